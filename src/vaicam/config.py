@@ -1,0 +1,288 @@
+"""The configuration tree: one frozen dataclass per concept, defaults = the paper.
+
+Every field carries its unit in its name (``_m``, ``_n``, ``_s``, ``_mps`` ...)
+and, in its metadata, the range it must lie in. ``from_dict`` accepts a partial
+tree (missing keys keep their defaults), rejects unknown keys and out-of-range
+or non-finite values with a :class:`~vaicam.errors.ConfigError` that names the
+offending key. ``to_dict`` gives the resolved tree that is saved next to every
+dataset, model and result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+from vaicam.errors import ConfigError
+
+
+def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
+       lo_open: bool = False, choices: tuple | None = None, doc: str = "") -> Any:
+    """A dataclass field with range metadata (``lo``/``hi`` inclusive unless ``lo_open``)."""
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "doc": doc}
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda: tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """MuJoCo scene: Panda + stick tool with spherical tip + table (SPEC.md section 2)."""
+
+    timestep_s: float = _f(0.001, lo=1e-4, hi=0.005, doc="physics and control period (1 kHz)")
+    robot_model: str = _f("builtin", choices=("builtin", "menagerie"),
+                          doc="'builtin' ships with vaicam; 'menagerie' loads panda_nohand.xml")
+    menagerie_path: str = _f("", doc="folder of a local mujoco_menagerie checkout")
+    tip_radius_m: float = _f(0.015, lo=0.002, hi=0.05, lo_open=False)
+    tool_length_m: float = _f(0.10, lo=0.02, hi=0.3, doc="flange to tip-sphere centre")
+    tool_mass_kg: float = _f(0.2, lo=0.0, hi=2.0)
+    table_height_m: float = _f(0.10, lo=-0.3, hi=0.5, doc="world z of the table top")
+    table_x_m: float = _f(0.45, lo=0.2, hi=0.8, doc="world x of the table centre")
+    friction_mu: float = _f(0.2, lo=0.0, hi=2.0, doc="Coulomb sliding friction coefficient")
+    friction_vs_mps: float = _f(0.002, lo=1e-5, hi=0.1, lo_open=True,
+                                doc="regularisation speed of the tanh Coulomb model")
+    contact_timeconst_s: float = _f(0.005, lo=0.002, hi=0.1,
+                                    doc="MuJoCo solref time constant of the tip-table contact")
+    contact_dampratio: float = _f(1.0, lo=0.1, hi=5.0)
+    ft_noise_std_n: float = _f(0.05, lo=0.0, hi=5.0, doc="Gaussian noise on the F/T force")
+    ft_filter_cutoff_hz: float = _f(0.0, lo=0.0, hi=500.0,
+                                    doc="first-order low-pass on the F/T reading; 0 = off")
+
+
+@dataclass(frozen=True)
+class ImpedanceConfig:
+    """Cartesian impedance with dynamics compensation (eqs. tau_ctrl, h_c)."""
+
+    k_trans_npm: float = _f(1700.0, lo=0.0, hi=1e5, lo_open=True)
+    k_rot_nmprad: float = _f(300.0, lo=0.0, hi=1e4, lo_open=True)
+    damping_ratio: float = _f(1.0, lo=0.0, hi=10.0, doc="xi in D = xi*sqrt(K) (paper)")
+    damping_mode: str = _f("paper", choices=("paper", "critical"),
+                           doc="'paper': D = xi sqrt(K); 'critical': D = 2 xi sqrt(K Lambda_ii)")
+    null_k_nmprad: float = _f(10.0, lo=0.0, hi=500.0, doc="null-space posture stiffness")
+    null_d_nmsprad: float = _f(2.0, lo=0.0, hi=100.0, doc="null-space posture damping")
+    compensate_joint_damping: bool = _f(True, doc="add tau_f = damping * qdot (eq. tau_ctrl)")
+
+
+@dataclass(frozen=True)
+class DFCConfig:
+    """PI direct force control on z (eq. DFC) and the approach that precedes it."""
+
+    kp_mpn: float = _f(1e-6, lo=0.0, hi=1e-2)
+    ki_mpns: float = _f(2e-3, lo=0.0, hi=1.0)
+    integral_limit_m: float = _f(0.03, lo=0.0, hi=0.2, lo_open=True,
+                                 doc="anti-windup bound of the integral correction")
+    contact_threshold_n: float = _f(1.0, lo=0.0, hi=50.0, lo_open=True)
+    contact_confirm_s: float = _f(0.02, lo=0.0, hi=1.0)
+    approach_height_m: float = _f(0.01, lo=0.0, hi=0.2, doc="tip start height above the table")
+    approach_speed_mps: float = _f(0.05, lo=0.001, hi=0.5)
+    settle_s: float = _f(1.0, lo=0.0, hi=20.0, doc="force settling before the line starts")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Limits every command passes through (libfranka-style)."""
+
+    tau_max_nm: tuple[float, ...] = _f((87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0), lo=0.0,
+                                       lo_open=True)
+    tau_rate_max_nm_per_step: float = _f(1.0, lo=0.0, hi=100.0, lo_open=True,
+                                         doc="1 Nm per 1 ms step = 1000 Nm/s")
+    force_limit_n: float = _f(60.0, lo=0.0, hi=500.0, lo_open=True)
+    retract_m: float = _f(0.02, lo=0.0, hi=0.2, doc="retreat along the normal on a force stop")
+    workspace_min_m: tuple[float, ...] = _f((0.1, -0.8, -0.2))
+    workspace_max_m: tuple[float, ...] = _f((0.9, 0.8, 1.0))
+
+
+@dataclass(frozen=True)
+class OptimizerConfig:
+    """Residual optimizer of Algorithm 1 (eqs. optimization_problem, cost_function)."""
+
+    alpha: float = _f(25.0, lo=0.0, hi=1e6, doc="N/m^2, penalty on the residual")
+    beta: float = _f(200.0, lo=0.0, hi=1e6, doc="N/m, penalty on the residual change")
+    rho_m: float = _f(0.003, lo=0.0, hi=0.05, lo_open=True)
+    grid_points: int = _f(61, lo=3, hi=10001)
+    beta_mode: str = _f("residual", choices=("residual", "setpoint"),
+                        doc="beta on r - r_prev (paper) or on the total setpoint change (ORACLE code)")
+    search: str = _f("dense", choices=("dense", "coarse_to_fine"))
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """Model approximator: ensemble of MLPs (paper table FFNN_configuration)."""
+
+    members: int = _f(3, lo=1, hi=32)
+    hidden: tuple[int, ...] = _f((200, 200, 200), lo=1)
+    lr: float = _f(1e-3, lo=0.0, hi=1.0, lo_open=True)
+    epochs: int = _f(50, lo=1, hi=10000)
+    batch_size: int = _f(256, lo=1, hi=1 << 20)
+    force_noise_std_n: float = _f(0.05, lo=0.0, hi=10.0, doc="noise on f_z during training")
+    lr_factor: float = _f(0.5, lo=0.0, hi=1.0, lo_open=True)
+    lr_patience: int = _f(3, lo=0, hi=1000)
+    stride: int = _f(5, lo=1, hi=1000, doc="keep every n-th transition (1 kHz is correlated)")
+    max_train_transitions: int = _f(200_000, lo=100)
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    """One episode: which controller, which position and force references."""
+
+    controller: str = _f("dfc", choices=("dfc", "oracle", "vaicam"))
+    speed_mps: float = _f(0.1, lo=0.0, hi=1.0, doc="0 = static waypoint")
+    length_m: float = _f(1.2, lo=0.0, hi=1.3, lo_open=True)
+    accel_mps2: float = _f(2.0, lo=0.01, hi=13.0, doc="ramp acceleration of the line")
+    line_x_m: float = _f(0.45, lo=0.2, hi=0.8)
+    line_y_center_m: float = _f(0.0, lo=-0.6, hi=0.6)
+    static_duration_s: float = _f(5.0, lo=0.0, hi=600.0, lo_open=True,
+                                  doc="duration of a static-waypoint episode")
+    force_mean_n: float = _f(12.0, lo=0.0, hi=60.0, lo_open=True)
+    force_amp_n: float = _f(4.0, lo=0.0, hi=60.0)
+    force_freq_hz: float = _f(0.2, lo=0.0, hi=50.0)
+    force_phase_rad: float = _f(0.0, lo=-10.0, hi=10.0)
+    seed: int = _f(0, lo=0)
+
+
+@dataclass(frozen=True)
+class VaicamConfig:
+    """The whole tree; the resolved copy is written as ``config.json``."""
+
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
+    dfc: DFCConfig = field(default_factory=DFCConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+
+
+def default_config() -> VaicamConfig:
+    """The paper's parameters."""
+    return VaicamConfig()
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain JSON-able dict of a config dataclass (tuples become lists)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def _check_number(path: str, value: Any, meta: dict, is_int: bool) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{path}: expected a number, got {value!r}")
+    if is_int:
+        if isinstance(value, float) and not value.is_integer():
+            raise ConfigError(f"{path}: expected an integer, got {value!r}")
+        value = int(value)
+    else:
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{path}: must be finite, got {value!r}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and (value < lo or (meta.get("lo_open") and value <= lo)):
+        op = ">" if meta.get("lo_open") else ">="
+        raise ConfigError(f"{path}: must be {op} {lo}, got {value!r}")
+    if hi is not None and value > hi:
+        raise ConfigError(f"{path}: must be <= {hi}, got {value!r}")
+    return value
+
+
+def _coerce(path: str, tp: Any, value: Any, meta: dict) -> Any:
+    choices = meta.get("choices")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: expected a string, got {value!r}")
+        if choices and value not in choices:
+            raise ConfigError(f"{path}: must be one of {', '.join(choices)}; got {value!r}")
+        return value
+    if tp in (int, float):
+        return _check_number(path, value, meta, tp is int)
+    if get_origin(tp) is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}: expected a list, got {value!r}")
+        (elt, *_rest) = get_args(tp)
+        return tuple(_coerce(f"{path}[{i}]", elt, v, meta) for i, v in enumerate(value))
+    raise ConfigError(f"{path}: unsupported type {tp}")  # pragma: no cover
+
+
+def _merge(cls: type, base: Any, data: dict[str, Any], prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix or 'config'}: expected an object, got {data!r}")
+    hints = get_type_hints(cls)
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        where = prefix or "config"
+        raise ConfigError(f"{where}: unknown key {unknown[0]!r}; valid keys: {', '.join(names)}")
+    changes = {}
+    for name, value in data.items():
+        f = names[name]
+        path = f"{prefix}.{name}" if prefix else name
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            changes[name] = _merge(tp, getattr(base, name), value, path)
+        else:
+            changes[name] = _coerce(path, tp, value, dict(f.metadata))
+    return dataclasses.replace(base, **changes)
+
+
+def from_dict(data: dict[str, Any], base: VaicamConfig | None = None) -> VaicamConfig:
+    """Apply a (partial) tree onto ``base`` (default: the paper's config), validating it."""
+    cfg = _merge(VaicamConfig, base or default_config(), data, "")
+    validate(cfg)
+    return cfg
+
+
+def override(cfg: Any, section: str | None = None, **changes: Any) -> Any:
+    """Validated ``dataclasses.replace``: ``override(cfg, "episode", speed_mps=0.2)``."""
+    if section is None:
+        return from_dict(changes, cfg)
+    return from_dict({section: changes}, cfg)
+
+
+def validate(cfg: VaicamConfig) -> None:
+    """Cross-field checks that a single field's range cannot express."""
+    s = cfg.safety
+    if len(s.tau_max_nm) != 7:
+        raise ConfigError(f"safety.tau_max_nm: expected 7 values, got {len(s.tau_max_nm)}")
+    for name in ("workspace_min_m", "workspace_max_m"):
+        if len(getattr(s, name)) != 3:
+            raise ConfigError(f"safety.{name}: expected 3 values (x, y, z)")
+    if any(lo >= hi for lo, hi in zip(s.workspace_min_m, s.workspace_max_m, strict=True)):
+        raise ConfigError("safety.workspace_min_m must be below workspace_max_m on every axis")
+    if cfg.optimizer.grid_points % 2 == 0:
+        raise ConfigError("optimizer.grid_points must be odd so that r = 0 is a candidate")
+    if cfg.plant.contact_timeconst_s < 2 * cfg.plant.timestep_s:
+        raise ConfigError("plant.contact_timeconst_s must be at least 2 * plant.timestep_s")
+    e = cfg.episode
+    if e.speed_mps > 0 and e.length_m / 2 > 0.6 + 1e-9 and abs(e.line_y_center_m) > 1e-9:
+        raise ConfigError("episode: a line longer than 1.2 m must be centred at y = 0")
+    if abs(e.line_y_center_m) + e.length_m / 2 > 0.6 + 1e-9 and e.speed_mps > 0:
+        raise ConfigError(
+            f"episode: the line reaches |y| = {abs(e.line_y_center_m) + e.length_m / 2:.3f} m; "
+            "the Panda reaches |y| <= 0.6 m at x = 0.45 m (shorten --length)")
+
+
+def load_config_file(path: str | Path, base: VaicamConfig | None = None) -> VaicamConfig:
+    """Read a JSON file shaped like ``config.json`` (partial trees allowed)."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {p}") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"config file {p} is not valid JSON: {exc.msg} (line {exc.lineno})") from None
+    return from_dict(data, base)
