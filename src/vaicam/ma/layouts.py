@@ -1,0 +1,72 @@
+"""State layouts of the model approximator (eq. ma_state) and the predictor contract.
+
+The MA maps ``(s_k, z_cmd_k)`` to ``delta_s = s_{k+1} - s_k`` (eqs. delta_s,
+MA_transition_function). ``z_cmd_k`` is the z setpoint actually commanded at step
+k (``x_f`` during DFC-only data collection, ``x_f + r`` under ORACLE/VAICAM).
+
+- SMA (ORACLE, static data):  s = (z, zdot, f_z)
+- DMA (VAICAM, moving data):  s = (z, zdot, v, f_z),  v = sqrt(xdot^2 + ydot^2)
+
+Column names refer to the episode schema (``vaicam.data.episodes``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from vaicam.errors import CheckpointError
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    name: str
+    state_columns: tuple[str, ...]
+    action_column: str = "z_cmd_m"
+
+    @property
+    def n_state(self) -> int:
+        return len(self.state_columns)
+
+    @property
+    def force_index(self) -> int:
+        """Index of f_z in the state (always the last entry)."""
+        return self.state_columns.index("f_z_n")
+
+
+SMA = StateLayout("sma", ("z_m", "zdot_mps", "f_z_n"))
+DMA = StateLayout("dma", ("z_m", "zdot_mps", "v_tan_mps", "f_z_n"))
+LAYOUTS: dict[str, StateLayout] = {"sma": SMA, "dma": DMA}
+
+#: Which layout each learned controller needs.
+CONTROLLER_LAYOUT: dict[str, str] = {"oracle": "sma", "vaicam": "dma"}
+
+
+def get_layout(name: str) -> StateLayout:
+    try:
+        return LAYOUTS[name]
+    except KeyError:
+        raise CheckpointError(
+            f"unknown state layout {name!r}; valid layouts: {', '.join(LAYOUTS)}") from None
+
+
+class ForcePredictor(Protocol):
+    """What the residual optimizer needs from a model (the ensemble or an analytic stand-in)."""
+
+    layout: StateLayout
+
+    def predict_force(self, state: np.ndarray, z_cmd: np.ndarray,
+                      out_mean: np.ndarray, out_spread: np.ndarray) -> None:
+        """Predict the next-step normal force for every candidate setpoint.
+
+        Args:
+            state: (n_state,) current state in ``layout.state_columns`` order (SI units).
+            z_cmd: (K,) candidate z setpoints [m].
+            out_mean: (>=K,) receives f_hat = f_z + mean over members of delta f_z [N].
+            out_spread: (>=K,) receives the members' standard deviation of f_hat [N].
+
+        Hot path: implementations must not allocate per call (preallocate for a max K).
+        """
+        ...
