@@ -42,6 +42,9 @@ class PlantConfig:
     tool_mass_kg: float = _f(0.2, lo=0.0, hi=2.0)
     table_height_m: float = _f(0.10, lo=-0.3, hi=0.5, doc="world z of the table top")
     table_x_m: float = _f(0.45, lo=0.2, hi=0.8, doc="world x of the table centre")
+    contact_model: str = _f("regularized_coulomb", choices=("regularized_coulomb", "native"),
+                            doc="frictionless MuJoCo contact + explicit tanh-Coulomb force "
+                                "(default), or MuJoCo's native condim-3 friction (chatters)")
     friction_mu: float = _f(0.2, lo=0.0, hi=2.0, doc="Coulomb sliding friction coefficient")
     friction_vs_mps: float = _f(0.002, lo=1e-5, hi=0.1, lo_open=True,
                                 doc="regularisation speed of the tanh Coulomb model")
@@ -77,8 +80,8 @@ class DFCConfig:
                                  doc="anti-windup bound of the integral correction")
     contact_threshold_n: float = _f(1.0, lo=0.0, hi=50.0, lo_open=True)
     contact_confirm_s: float = _f(0.02, lo=0.0, hi=1.0)
-    approach_height_m: float = _f(0.01, lo=0.0, hi=0.2, doc="tip start height above the table")
-    approach_speed_mps: float = _f(0.05, lo=0.001, hi=0.5)
+    approach_height_m: float = _f(0.005, lo=0.0, hi=0.2, doc="tip start height above the table")
+    approach_speed_mps: float = _f(0.005, lo=0.001, hi=0.5)
     settle_s: float = _f(1.0, lo=0.0, hi=20.0, doc="force settling before the line starts")
 
 
@@ -132,7 +135,7 @@ class EpisodeConfig:
     controller: str = _f("dfc", choices=("dfc", "oracle", "vaicam"))
     speed_mps: float = _f(0.1, lo=0.0, hi=1.0, doc="0 = static waypoint")
     length_m: float = _f(1.2, lo=0.0, hi=1.3, lo_open=True)
-    accel_mps2: float = _f(2.0, lo=0.01, hi=13.0, doc="ramp acceleration of the line")
+    accel_mps2: float = _f(1.0, lo=0.01, hi=13.0, doc="ramp acceleration of the line")
     line_x_m: float = _f(0.45, lo=0.2, hi=0.8)
     line_y_center_m: float = _f(0.0, lo=-0.6, hi=0.6)
     static_duration_s: float = _f(5.0, lo=0.0, hi=600.0, lo_open=True,

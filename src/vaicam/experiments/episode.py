@@ -1,0 +1,264 @@
+"""One closed-loop episode in simulation: approach, settle, motion; metrics.
+
+Timeline (1 ms steps):
+
+    phase 0  approach  tip starts ``approach_height_m`` above the table, the z
+                       setpoint descends until contact is confirmed
+    phase 1  settle    DFC (+ residual) at the reference's initial value, ``settle_s``
+    phase 2  motion    the position reference runs (line / static waypoint / sine)
+                       with the force reference ``f(tau)``; RMSE is taken here
+    phase 3  stop      only after a safety stop: retract along the normal, then end
+
+The loop below is the hot path: every column is preallocated for the longest
+possible episode, noise is pre-drawn, and the per-step code allocates nothing
+of its own (numpy.linalg's small temporaries inside the impedance law aside).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vaicam.config import VaicamConfig
+from vaicam.control.force_controller import ForceTrackingController
+from vaicam.control.impedance import CartesianImpedance
+from vaicam.control.safety import SafetyLayer
+from vaicam.errors import VaicamError
+from vaicam.plant import panda_model as pm
+from vaicam.plant.ik import solve_tip_ik
+from vaicam.plant.plant import Plant
+from vaicam.references import LineReference, SineForce, SineReference, StaticWaypoint
+
+FLOAT_COLUMNS = ("t_s", "x_m", "y_m", "z_m", "xdot_mps", "ydot_mps", "zdot_mps", "v_tan_mps",
+                 "f_z_n", "f_z_true_n", "f_t_n", "f_ref_n", "z_ref_m", "x_f_m", "z_cmd_m",
+                 "residual_m", "spread_n")
+BOOL_COLUMNS = ("in_contact", "fallback", "tau_limit_hit")
+SLIDING_MIN_SPEED_MPS = 0.005
+
+
+@dataclass
+class EpisodeResult:
+    columns: dict[str, np.ndarray]
+    metrics: dict[str, Any]
+    config: VaicamConfig
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def build_position_reference(cfg: VaicamConfig, motion: str = "line", **kw):
+    """The episode's position reference from ``cfg.episode`` (or explicit ``kw``)."""
+    e = cfg.episode
+    if motion == "sine":
+        return SineReference(e.line_x_m, e.line_y_center_m, kw["amplitude_m"], kw["freq_hz"],
+                             kw["duration_s"])
+    if motion == "static" or e.speed_mps == 0.0:
+        return StaticWaypoint(kw.get("x_m", e.line_x_m), kw.get("y_m", e.line_y_center_m),
+                              kw.get("duration_s", e.static_duration_s))
+    return LineReference(e.line_x_m, e.line_y_center_m - e.length_m / 2, 0.0, 1.0,
+                         e.length_m, e.speed_mps, e.accel_mps2)
+
+
+_IK_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def start_configuration(plant: Plant, x_m: float, y_m: float, z_m: float) -> tuple:
+    """Joint angles with the tip at (x, y, z) pointing down, and the desired rotation."""
+    _, rot_down = plant.tip_pose(pm.HOME_Q)
+    key = (plant.cfg, round(x_m, 9), round(y_m, 9), round(z_m, 9))
+    if key not in _IK_CACHE:
+        q_guess = pm.HOME_Q.copy()
+        q_guess[0] = math.atan2(y_m, x_m)
+        _IK_CACHE[key] = solve_tip_ik(plant.model, np.array([x_m, y_m, z_m]), rot_down, q_guess)
+    return _IK_CACHE[key].copy(), rot_down
+
+
+def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | None = None,
+                optimizer=None, layout=None, progress: bool = False,
+                plant: Plant | None = None) -> EpisodeResult:
+    """Simulate one episode and return its per-step columns and metrics.
+
+    Args:
+        cfg: resolved configuration (``cfg.episode`` describes the default line).
+        position_ref: a reference from :mod:`vaicam.references` (default: from cfg).
+        force_ref: force reference (default: the sine of ``cfg.episode``).
+        optimizer, layout: a residual optimizer and its model's state layout
+            (ORACLE / VAICAM); None for the DFC.
+        progress: show a progress bar (simulated seconds).
+        plant: reuse an existing plant (same ``cfg.plant``) to skip model compilation.
+    """
+    e = cfg.episode
+    pos_ref = position_ref if position_ref is not None else build_position_reference(cfg)
+    f_ref_fn = force_ref if force_ref is not None else SineForce(
+        e.force_mean_n, e.force_amp_n, e.force_freq_hz, e.force_phase_rad)
+    if plant is None:
+        plant = Plant(cfg.plant, seed=e.seed)
+    dt = plant.dt
+    x0, y0 = pos_ref.start()
+    z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
+    z0 = z_surface + cfg.dfc.approach_height_m
+    q0, rot_des = start_configuration(plant, x0, y0, z0)
+    plant.reset(q0, seed=e.seed)
+
+    imp = CartesianImpedance(cfg.impedance, pm.JOINT_DAMPING)
+    imp.reset(q0)
+    ctrl = ForceTrackingController(cfg, optimizer, layout)
+    ctrl.reset(z0)
+    safety = SafetyLayer(cfg.safety)
+    safety.reset(plant.data.qfrc_bias[:7])
+
+    approach_max_s = cfg.dfc.approach_height_m / cfg.dfc.approach_speed_mps + 1.0
+    retract_s = 0.3
+    n_max = int(math.ceil((approach_max_s + cfg.dfc.settle_s + pos_ref.duration_s + retract_s)
+                          / dt)) + 2
+    cols = {k: np.zeros(n_max) for k in FLOAT_COLUMNS}
+    bcols = {k: np.zeros(n_max, dtype=bool) for k in BOOL_COLUMNS}
+    phase = np.zeros(n_max, dtype=np.int8)
+    noise = plant.noise_block(n_max)
+
+    pos_d = np.array([x0, y0, z0])
+    twist_d = np.zeros(6)
+    p2 = np.zeros(2)
+    v2 = np.zeros(2)
+    tau = np.zeros(7)
+    st = plant.state
+    status = "completed"
+    ph = 0
+    t_phase = 0.0  # time when the current phase began
+    f_hold = f_ref_fn(0.0)
+    retract_until = -1.0
+    bar = _progress_bar(progress, n_max * dt)
+    wall0 = time.perf_counter()
+
+    # Bind the columns to locals: the loop below runs ~1e5-1e6 times.
+    c_t, c_x, c_y, c_z = cols["t_s"], cols["x_m"], cols["y_m"], cols["z_m"]
+    c_xd, c_yd, c_zd, c_v = cols["xdot_mps"], cols["ydot_mps"], cols["zdot_mps"], cols["v_tan_mps"]
+    c_f, c_ft, c_fn, c_fr = cols["f_z_n"], cols["f_z_true_n"], cols["f_t_n"], cols["f_ref_n"]
+    c_zr, c_xf, c_zc, c_r, c_sp = (cols["z_ref_m"], cols["x_f_m"], cols["z_cmd_m"],
+                                   cols["residual_m"], cols["spread_n"])
+    b_c, b_fb, b_lim = bcols["in_contact"], bcols["fallback"], bcols["tau_limit_hit"]
+    k = 0
+    for k in range(n_max):  # noqa: B007 - k is used after the loop
+        t = k * dt
+        plant.sense(noise[k])
+        tw = st.tip_twist
+        v_tan = math.hypot(tw[0], tw[1])
+        # ---- phase logic and references
+        if ph == 0:
+            f_ref = f_hold
+            if ctrl.in_contact_mode:
+                ph, t_phase = 1, t
+            if t > approach_max_s:
+                raise VaicamError("no contact with the table during the approach; "
+                                  "check plant.table_height_m and dfc.approach_height_m")
+        if ph == 1:
+            f_ref = f_hold
+            if t - t_phase >= cfg.dfc.settle_s:
+                ph, t_phase = 2, t
+        if ph == 2:
+            tau_m = t - t_phase
+            if tau_m > pos_ref.duration_s:
+                break
+            pos_ref.eval(tau_m, p2, v2)
+            pos_d[0], pos_d[1] = p2[0], p2[1]
+            twist_d[0], twist_d[1] = v2[0], v2[1]
+            f_ref = f_ref_fn(tau_m)
+        if ph == 3:
+            f_ref = 0.0
+            if t >= retract_until:
+                break
+        else:
+            trip = safety.check_state(st.tip_pos_m, st.f_z_n)
+            if trip is not None:
+                status = f"{trip}_stop"
+                ph = 3
+                retract_until = t + retract_s
+                pos_d[2] = st.tip_pos_m[2] + cfg.safety.retract_m
+                twist_d[:] = 0.0
+        # ---- control
+        if ph != 3:
+            pos_d[2] = ctrl.step(st.tip_pos_m[2], tw[2], v_tan, st.f_z_n, f_ref)
+        imp.torque(st.tip_pos_m, st.tip_rot, tw, pos_d, rot_des, twist_d, st.q, st.qd,
+                   st.jac, st.mass_matrix, st.bias_nm, tau, st.minv_jac_t)
+        safety.filter(tau, tau)
+        plant.actuate(tau)
+        # ---- log (state at the start of step k, command of step k)
+        c_t[k] = t
+        c_x[k], c_y[k], c_z[k] = st.tip_pos_m
+        c_xd[k], c_yd[k], c_zd[k] = tw[0], tw[1], tw[2]
+        c_v[k] = v_tan
+        c_f[k] = st.f_z_n
+        c_ft[k] = st.f_z_true_n
+        c_fn[k] = st.f_t_n
+        c_fr[k] = f_ref
+        c_zr[k] = ctrl.dfc.z_ref_m if ctrl.in_contact_mode else z0
+        c_xf[k] = ctrl.x_f
+        c_zc[k] = pos_d[2]
+        c_r[k] = ctrl.residual
+        c_sp[k] = ctrl.spread
+        b_c[k] = st.in_contact
+        b_fb[k] = ctrl.fallback
+        b_lim[k] = safety.last_step_limited
+        phase[k] = ph
+        if bar is not None and k % 1000 == 0:
+            bar.update(1000 * dt)
+    else:
+        k = n_max
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - wall0
+    n = k
+    out = {kk: v[:n].copy() for kk, v in cols.items()}
+    out.update({kk: v[:n].copy() for kk, v in bcols.items()})
+    out["phase"] = phase[:n].copy()
+    metrics = episode_metrics(out, cfg, status, wall, safety, ctrl)
+    return EpisodeResult(out, metrics, cfg)
+
+
+def episode_metrics(c: dict[str, np.ndarray], cfg: VaicamConfig, status: str, wall_s: float,
+                    safety: SafetyLayer, ctrl: ForceTrackingController) -> dict[str, Any]:
+    """Metrics of one episode (RMSE over phase 2, the force-controlled motion segment)."""
+    seg = c["phase"] == 2
+    err = c["f_ref_n"][seg] - c["f_z_n"][seg]
+    rmse = float(np.sqrt(np.mean(err**2))) if err.size else float("nan")
+    sliding = seg & (c["v_tan_mps"] > SLIDING_MIN_SPEED_MPS) & (c["f_z_true_n"] > 1.0)
+    # f_t / f_n from the noise-free F/T reading (tangential) and the contact normal force.
+    ratio = c["f_t_n"][sliding] / np.maximum(c["f_z_true_n"][sliding], 1e-9)
+    sc = safety.counters
+    return {
+        "controller": cfg.episode.controller,
+        "speed_mps": cfg.episode.speed_mps,
+        "status": status,
+        "rmse_n": rmse,
+        "rmse_true_n": float(np.sqrt(np.mean((c["f_ref_n"][seg] - c["f_z_true_n"][seg]) ** 2)))
+        if err.size else float("nan"),
+        "max_f_z_n": float(np.max(c["f_z_true_n"])) if c["f_z_true_n"].size else 0.0,
+        "steps": int(c["t_s"].size),
+        "segment_steps": int(seg.sum()),
+        "sim_time_s": float(c["t_s"].size * cfg.plant.timestep_s),
+        "wall_time_s": wall_s,
+        "realtime_factor": float(c["t_s"].size * cfg.plant.timestep_s / max(wall_s, 1e-9)),
+        "contact_lost_steps": int((seg & (c["f_z_true_n"] <= 0.0)).sum()),
+        "torque_limit_hits": sc.torque_limit_hits,
+        "rate_limit_hits": sc.rate_limit_hits,
+        "nonfinite_commands": sc.nonfinite_steps,
+        "measurement_faults": ctrl.measurement_faults,
+        "fallback_steps": ctrl.fallback_steps,
+        "ft_ratio_mean": float(np.mean(ratio)) if ratio.size else float("nan"),
+        "sliding_steps": int(sliding.sum()),
+    }
+
+
+def _progress_bar(enabled: bool, total_s: float):
+    if not enabled:
+        return None
+    import sys
+
+    from tqdm import tqdm
+
+    if not sys.stderr.isatty():
+        return None
+    return tqdm(total=round(total_s, 1), unit="sim s", desc="episode", leave=False,
+                bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}<{remaining}]")

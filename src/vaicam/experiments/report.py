@@ -1,0 +1,482 @@
+"""Tables, figures and the report of the two experiments (pure functions of numbers).
+
+Experiment I compares the model approximators (SMA vs DMA, paper table
+``table:ma``), Experiment II the controllers (DFC, ORACLE, VAICAM, paper table
+``table:results``). Each writer takes per-trajectory RMSEs grouped by speed,
+reduces them to mean and std per speed, and writes a CSV (full precision), a
+Markdown table (4 significant digits, the paper's figures in side columns), a
+figure and a JSON file. Everything is written atomically (:mod:`vaicam.io`);
+figures use matplotlib's Agg canvas directly, so no global backend is changed.
+
+Std is the population std (``ddof=0``) across the trajectories of one speed.
+The improvement factors are ratios of the per-speed means:
+``eta = RMSE_SMA / RMSE_DMA``, ``eta_DFC = RMSE_DFC / RMSE_VAICAM``,
+``eta_ORACLE = RMSE_ORACLE / RMSE_VAICAM``.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import io
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+
+import vaicam
+from vaicam.errors import VaicamError
+from vaicam.io import atomic_path, atomic_write_json, atomic_write_text
+
+PAPER_SPEEDS_MPS = (0.01, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
+
+#: Paper, Table ``table:ma``: average RMSE [N] of the next-force prediction.
+PAPER_MA = MappingProxyType({
+    "speeds_mps": PAPER_SPEEDS_MPS,
+    "rmse_sma_n": (0.0154, 0.0135, 0.0155, 0.0203, 0.0312, 0.0456, 0.0557, 0.0684, 0.0819,
+                   0.0936, 0.104),
+    "rmse_dma_n": (0.0397, 0.0203, 0.022, 0.0228, 0.0207, 0.0165, 0.0225, 0.0216, 0.0188,
+                   0.0196, 0.0188),
+    "eta": (0.3877, 0.663, 0.7029, 0.8893, 1.511, 2.7628, 2.4777, 3.1683, 4.3528, 4.7841,
+            5.5422),
+})
+
+#: Paper, Table ``table:results``: average force-tracking RMSE [N] per controller.
+PAPER_CONTROL = MappingProxyType({
+    "speeds_mps": PAPER_SPEEDS_MPS,
+    "rmse_n": MappingProxyType({
+        "dfc": (2.0579, 2.0602, 2.1022, 2.1563, 2.199, 2.3638, 2.4995, 2.6919, 2.973, 3.1873,
+                3.3923),
+        "oracle": (2.1222, 2.1867, 2.2118, 3.135, 3.5081, 3.8424, 4.3858, 4.6601, 4.883, 4.978,
+                   5.4201),
+        "vaicam": (2.0676, 1.8917, 2.0259, 2.0528, 2.0697, 2.0362, 2.1098, 2.0553, 2.3837,
+                   2.5117, 2.8123),
+    }),
+    "eta_dfc": (0.9953, 1.0891, 1.0377, 1.0504, 1.0624, 1.1609, 1.1847, 1.3097, 1.2472, 1.269,
+                1.2062),
+    "eta_oracle": (1.0264, 1.1559, 1.0918, 1.5272, 1.695, 1.887, 2.0788, 2.2673, 2.0485, 1.982,
+                   1.9273),
+})
+
+#: Controllers of the paper, in table order; others follow in the order given.
+PAPER_CONTROLLERS = ("dfc", "oracle", "vaicam")
+_LABELS = {"dfc": "DFC", "oracle": "ORACLE", "vaicam": "VAICAM", "sma": "SMA", "dma": "DMA"}
+_COLORS = {"dfc": "tab:gray", "oracle": "tab:orange", "vaicam": "tab:blue",
+           "sma": "tab:orange", "dma": "tab:blue"}
+TRACE_SPEED_MPS = 0.20
+_DASH = "—"
+
+
+# ------------------------------------------------------------------ numbers, text
+
+def _fmt(x: float | None) -> str:
+    """4 significant digits; a dash for a missing value."""
+    return _DASH if x is None else f"{x:.4g}"
+
+
+def _fmt_paper(x: float | None) -> str:
+    """A paper figure exactly as printed in the paper."""
+    return _DASH if x is None else repr(x)
+
+
+def _fmt_mean_std(mean: float | None, std: float | None) -> str:
+    return _DASH if mean is None else f"{mean:.4g} ± {std:.4g}"
+
+
+def _label(name: str) -> str:
+    return _LABELS.get(name, name.upper())
+
+
+def _ratio(num: float | None, den: float | None) -> float | None:
+    if num is None or den is None or den == 0.0:
+        return None
+    return float(num / den)
+
+
+def _paper_value(speed_mps: float, values: Sequence[float]) -> float | None:
+    """The paper's value at ``speed_mps``, or None when the paper has no such speed."""
+    for s, v in zip(PAPER_SPEEDS_MPS, values, strict=True):
+        if math.isclose(s, speed_mps, rel_tol=0.0, abs_tol=1e-9):
+            return v
+    return None
+
+
+def _stats(name: str, speeds: Sequence[float],
+           per_traj: Sequence[Sequence[float]]) -> tuple[list[float], list[float], list[int]]:
+    """Per-speed mean, population std and count of per-trajectory RMSEs."""
+    if len(per_traj) != len(speeds):
+        raise VaicamError(f"{name}: {len(per_traj)} groups of RMSEs for {len(speeds)} speeds; "
+                          "give one list of per-trajectory RMSEs per speed")
+    means, stds, counts = [], [], []
+    for speed, values in zip(speeds, per_traj, strict=True):
+        arr = np.asarray(values, dtype=np.float64)
+        if arr.ndim != 1 or arr.size == 0 or not np.isfinite(arr).all():
+            raise VaicamError(f"{name}: the RMSEs at {speed} m/s must be a non-empty list of "
+                              f"finite numbers, got {list(values)!r}")
+        means.append(float(arr.mean()))
+        stds.append(float(arr.std()))
+        counts.append(int(arr.size))
+    return means, stds, counts
+
+
+def _check_speeds(speeds: Sequence[float]) -> list[float]:
+    out = [float(s) for s in speeds]
+    if not out or not all(math.isfinite(s) for s in out):
+        raise VaicamError(f"speeds must be a non-empty list of finite numbers, got {speeds!r}")
+    return out
+
+
+def _md_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _write_csv(path: Path, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows([["" if v is None else v for v in row] for row in rows])
+    atomic_write_text(path, buf.getvalue())
+
+
+def _save_figure(fig: Any, path: Path) -> None:
+    """Render ``fig`` (a matplotlib Figure) to PNG atomically."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=150, bbox_inches="tight")
+
+
+def _new_figure(ncols: int, nrows: int = 1, width_in: float = 11.0,
+                height_in: float = 4.0) -> tuple[Any, Any]:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width_in, height_in), layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    return fig, axes
+
+
+def _plot_band(ax: Any, speeds: Sequence[float], mean: Sequence[float], std: Sequence[float],
+               label: str, color: str, log: bool) -> None:
+    x, m, s = (np.asarray(v, dtype=np.float64) for v in (speeds, mean, std))
+    lower = m - s
+    if log:  # a band that reaches 0 cannot be drawn on a log axis: clip it
+        lower = np.maximum(lower, m / 10.0)
+    ax.plot(x, m, "o-", color=color, label=label, markersize=4)
+    ax.fill_between(x, lower, m + s, color=color, alpha=0.2, linewidth=0)
+
+
+# ----------------------------------------------------------------- Experiment I
+
+def ma_table_markdown(ma: Mapping[str, Any]) -> str:
+    """Experiment I table (paper layout, the paper's figures beside ours)."""
+    header = ["Velocity [m/s]", "SMA RMSE [N]", "DMA RMSE [N]", "η",
+              "paper SMA [N]", "paper DMA [N]", "paper η"]
+    rows = []
+    for i, v in enumerate(ma["speeds_mps"]):
+        rows.append([
+            _fmt(v), _fmt_mean_std(ma["rmse_sma_n"][i], ma["std_sma_n"][i]),
+            _fmt_mean_std(ma["rmse_dma_n"][i], ma["std_dma_n"][i]), _fmt(ma["eta"][i]),
+            *(_fmt_paper(_paper_value(v, PAPER_MA[k])) for k in ("rmse_sma_n", "rmse_dma_n",
+                                                                   "eta")),
+        ])
+    return _md_table(header, rows)
+
+
+def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
+                     rmse_sma_per_traj: Sequence[Sequence[float]],
+                     rmse_dma_per_traj: Sequence[Sequence[float]]) -> dict[str, Any]:
+    """Write the Experiment I outputs: ``table_ma.csv/.md``, the figure and ``ma.json``.
+
+    Args:
+        out_dir: Output folder (created if needed).
+        speeds: Tangential speeds [m/s], one per group.
+        rmse_sma_per_traj: Per speed, the SMA's next-force RMSE [N] of each trajectory.
+        rmse_dma_per_traj: The same for the DMA.
+
+    Returns:
+        The ``ma.json`` dict: ``speeds_mps, rmse_sma_n, rmse_dma_n, std_sma_n,
+        std_dma_n, eta`` (lists per speed; ``eta[i] = rmse_sma_n[i] / rmse_dma_n[i]``,
+        None if the DMA's RMSE is 0) and ``n_traj``.
+    """
+    out = Path(out_dir)
+    speeds = _check_speeds(speeds)
+    sma, sma_std, n_sma = _stats("SMA", speeds, rmse_sma_per_traj)
+    dma, dma_std, n_dma = _stats("DMA", speeds, rmse_dma_per_traj)
+    ma = {"speeds_mps": speeds, "rmse_sma_n": sma, "rmse_dma_n": dma, "std_sma_n": sma_std,
+          "std_dma_n": dma_std, "eta": [_ratio(s, d) for s, d in zip(sma, dma, strict=True)],
+          "n_traj": {"sma": n_sma, "dma": n_dma}}
+    _write_csv(out / "table_ma.csv",
+               ["speed_mps", "rmse_sma_n", "std_sma_n", "rmse_dma_n", "std_dma_n", "eta",
+                "n_traj_sma", "n_traj_dma", "paper_rmse_sma_n", "paper_rmse_dma_n",
+                "paper_eta"],
+               [[v, sma[i], sma_std[i], dma[i], dma_std[i], ma["eta"][i], n_sma[i], n_dma[i],
+                 *(_paper_value(v, PAPER_MA[k]) for k in ("rmse_sma_n", "rmse_dma_n", "eta"))]
+                for i, v in enumerate(speeds)])
+    atomic_write_text(out / "table_ma.md",
+                      "Average next-force RMSE of the static (SMA) and dynamic (DMA) model "
+                      "approximators across trajectories (mean ± std); η = SMA / DMA.\n\n"
+                      + ma_table_markdown(ma))
+    _plot_ma(out / "fig_ma_rmse_vs_speed.png", ma)
+    atomic_write_json(out / "ma.json", ma)
+    return ma
+
+
+def _plot_ma(path: Path, ma: Mapping[str, Any]) -> None:
+    # Log y: the models are judged by their ratio, and a ratio is a distance on a log axis.
+    fig, axes = _new_figure(2)
+    ours, paper = axes[0]
+    for key in ("sma", "dma"):
+        _plot_band(ours, ma["speeds_mps"], ma[f"rmse_{key}_n"], ma[f"std_{key}_n"],
+                   _label(key), _COLORS[key], log=True)
+        paper.plot(PAPER_MA["speeds_mps"], PAPER_MA[f"rmse_{key}_n"], "s--", markersize=4,
+                   color=_COLORS[key], label=_label(key))
+    _style_axes(ours, "This run (MuJoCo): mean ± std", "next-force RMSE [N]", log=True)
+    _style_axes(paper, "Paper (Gazebo), table table:ma", "next-force RMSE [N]", log=True)
+    _save_figure(fig, path)
+
+
+def _style_axes(ax: Any, title: str, ylabel: str, log: bool) -> None:
+    if log:
+        ax.set_yscale("log")
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("tangential speed [m/s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+
+
+# ---------------------------------------------------------------- Experiment II
+
+def _controller_order(names: Sequence[str]) -> list[str]:
+    return [c for c in PAPER_CONTROLLERS if c in names] + \
+           [c for c in names if c not in PAPER_CONTROLLERS]
+
+
+def control_table_markdown(control: Mapping[str, Any]) -> str:
+    """Experiment II table (paper layout, the paper's figures beside ours)."""
+    ctrls = _controller_order(list(control["rmse_n"]))
+    shown = _controller_order(list(PAPER_CONTROLLERS) + ctrls)
+    header = ["Velocity [m/s]", *(f"{_label(c)} [N]" for c in shown), "η DFC", "η ORACLE",
+              *(f"paper {_label(c)} [N]" for c in PAPER_CONTROLLERS), "paper η DFC",
+              "paper η ORACLE"]
+    rows = []
+    for i, v in enumerate(control["speeds_mps"]):
+        cells = [_fmt(v)]
+        for c in shown:
+            if c in control["rmse_n"]:
+                cells.append(_fmt_mean_std(control["rmse_n"][c][i], control["std_n"][c][i]))
+            else:
+                cells.append(_DASH)
+        cells += [_fmt(control["eta_dfc"][i]), _fmt(control["eta_oracle"][i])]
+        cells += [_fmt_paper(_paper_value(v, PAPER_CONTROL["rmse_n"][c]))
+                  for c in PAPER_CONTROLLERS]
+        cells += [_fmt_paper(_paper_value(v, PAPER_CONTROL[k])) for k in ("eta_dfc",
+                                                                         "eta_oracle")]
+        rows.append(cells)
+    return _md_table(header, rows)
+
+
+def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
+                          rmse_per_traj: Mapping[str, Sequence[Sequence[float]]],
+                          trace: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Write the Experiment II outputs: ``table_control.csv/.md``, figures, ``control.json``.
+
+    Args:
+        out_dir: Output folder (created if needed).
+        speeds: Tangential speeds [m/s], one per group.
+        rmse_per_traj: Controller name (``dfc``, ``oracle``, ``vaicam``, ...) -> per
+            speed, the force-tracking RMSE [N] of each trajectory.
+        trace: Optional force trace of one trajectory (at 0.2 m/s): ``t_s`` and
+            ``f_ref_n`` of the reference, and per controller a dict with ``t_s`` and
+            ``f_z_n``, e.g. ``trace["vaicam"]["f_z_n"]``; drawn as
+            ``fig_force_tracking_0.20.png``.
+
+    Returns:
+        The ``control.json`` dict: ``speeds_mps``, ``rmse_n`` and ``std_n``
+        ({controller: list per speed}), ``eta_dfc`` and ``eta_oracle`` (lists;
+        None where a controller is missing) and ``n_traj``.
+    """
+    out = Path(out_dir)
+    speeds = _check_speeds(speeds)
+    if not rmse_per_traj:
+        raise VaicamError("write_control_outputs: no controller results given")
+    ctrls = _controller_order(list(rmse_per_traj))
+    stats = {c: _stats(_label(c), speeds, rmse_per_traj[c]) for c in ctrls}
+    rmse = {c: stats[c][0] for c in ctrls}
+    none = [None] * len(speeds)
+    vaicam_rmse = rmse.get("vaicam", none)
+    control = {
+        "speeds_mps": speeds,
+        "rmse_n": rmse,
+        "std_n": {c: stats[c][1] for c in ctrls},
+        "eta_dfc": [_ratio(a, b) for a, b in zip(rmse.get("dfc", none), vaicam_rmse,
+                                                 strict=True)],
+        "eta_oracle": [_ratio(a, b) for a, b in zip(rmse.get("oracle", none), vaicam_rmse,
+                                                    strict=True)],
+        "n_traj": {c: stats[c][2] for c in ctrls},
+    }
+    _write_control_csv(out / "table_control.csv", control, ctrls)
+    atomic_write_text(out / "table_control.md",
+                      "Average force-tracking RMSE across trajectories (mean ± std); "
+                      "η DFC = DFC / VAICAM, η ORACLE = ORACLE / VAICAM.\n\n"
+                      + control_table_markdown(control))
+    _plot_control(out / "fig_control_rmse_vs_speed.png", control, ctrls)
+    if trace is not None:
+        plot_force_trace(out / f"fig_force_tracking_{TRACE_SPEED_MPS:.2f}.png", trace)
+    atomic_write_json(out / "control.json", control)
+    return control
+
+
+def _write_control_csv(path: Path, control: Mapping[str, Any], ctrls: Sequence[str]) -> None:
+    header = ["speed_mps"]
+    for c in ctrls:
+        header += [f"rmse_{c}_n", f"std_{c}_n", f"n_traj_{c}"]
+    header += ["eta_dfc", "eta_oracle", *(f"paper_rmse_{c}_n" for c in PAPER_CONTROLLERS),
+               "paper_eta_dfc", "paper_eta_oracle"]
+    rows = []
+    for i, v in enumerate(control["speeds_mps"]):
+        row: list[Any] = [v]
+        for c in ctrls:
+            row += [control["rmse_n"][c][i], control["std_n"][c][i], control["n_traj"][c][i]]
+        row += [control["eta_dfc"][i], control["eta_oracle"][i]]
+        row += [_paper_value(v, PAPER_CONTROL["rmse_n"][c]) for c in PAPER_CONTROLLERS]
+        row += [_paper_value(v, PAPER_CONTROL[k]) for k in ("eta_dfc", "eta_oracle")]
+        rows.append(row)
+    _write_csv(path, header, rows)
+
+
+def _plot_control(path: Path, control: Mapping[str, Any], ctrls: Sequence[str]) -> None:
+    # Linear y: the controllers' RMSEs lie within a factor of ~3 of each other.
+    fig, axes = _new_figure(2)
+    ours, paper = axes[0]
+    for c in ctrls:
+        _plot_band(ours, control["speeds_mps"], control["rmse_n"][c], control["std_n"][c],
+                   _label(c), _COLORS.get(c, "tab:green"), log=False)
+    for c in PAPER_CONTROLLERS:
+        paper.plot(PAPER_CONTROL["speeds_mps"], PAPER_CONTROL["rmse_n"][c], "s--",
+                   markersize=4, color=_COLORS[c], label=_label(c))
+    _style_axes(ours, "This run (MuJoCo): mean ± std", "force-tracking RMSE [N]", log=False)
+    _style_axes(paper, "Paper (Gazebo), table table:results", "force-tracking RMSE [N]",
+                log=False)
+    _save_figure(fig, path)
+
+
+def _trace_array(trace: Mapping[str, Any], *keys: str) -> np.ndarray:
+    value: Any = trace
+    for key in keys:
+        if not isinstance(value, Mapping) or key not in value:
+            raise VaicamError(f"force trace: missing {'/'.join(keys)}")
+        value = value[key]
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 1 or arr.size == 0 or not np.isfinite(arr).all():
+        raise VaicamError(f"force trace: {'/'.join(keys)} must be a non-empty 1-D array of "
+                          "finite numbers")
+    return arr
+
+
+def plot_force_trace(path: str | Path, trace: Mapping[str, Any]) -> None:
+    """Force vs time of each controller in ``trace`` against the reference, and its error.
+
+    ``trace`` holds ``t_s`` and ``f_ref_n`` (the reference) and, per controller,
+    a dict with ``t_s`` and ``f_z_n``; ``speed_mps`` (optional) labels the title.
+    """
+    t_ref, f_ref = _trace_array(trace, "t_s"), _trace_array(trace, "f_ref_n")
+    if t_ref.shape != f_ref.shape:
+        raise VaicamError("force trace: t_s and f_ref_n have different lengths")
+    ctrls = _controller_order([k for k, v in trace.items() if isinstance(v, Mapping)])
+    if not ctrls:
+        raise VaicamError("force trace: no controller traces (dicts with t_s and f_z_n)")
+    fig, axes = _new_figure(1, nrows=2, width_in=10.0, height_in=6.0)
+    top, bottom = axes[0][0], axes[1][0]
+    top.plot(t_ref, f_ref, "k--", linewidth=1.2, label="reference")
+    for c in ctrls:
+        t, f = _trace_array(trace, c, "t_s"), _trace_array(trace, c, "f_z_n")
+        if t.shape != f.shape:
+            raise VaicamError(f"force trace: {c}/t_s and {c}/f_z_n have different lengths")
+        color = _COLORS.get(c, "tab:green")
+        top.plot(t, f, color=color, linewidth=0.9, label=_label(c))
+        bottom.plot(t, f - np.interp(t, t_ref, f_ref), color=color, linewidth=0.9,
+                    label=_label(c))
+    speed = float(trace.get("speed_mps", TRACE_SPEED_MPS))
+    top.set_title(f"Force tracking on one test trajectory at {speed:.2f} m/s", fontsize=10)
+    top.set_ylabel("normal force f_z [N]")
+    bottom.set_ylabel("f_z − f_ref [N]")
+    bottom.set_xlabel("time [s]")
+    for ax in (top, bottom):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    _save_figure(fig, Path(path))
+
+
+# ----------------------------------------------------------------------- report
+
+def _timing_table(timing_s: Mapping[str, float]) -> str:
+    rows = [[name, _fmt(float(sec)), _hms(float(sec))] for name, sec in timing_s.items()]
+    total = float(sum(float(v) for v in timing_s.values()))
+    rows.append(["**total**", f"**{_fmt(total)}**", f"**{_hms(total)}**"])
+    return _md_table(["stage", "wall time [s]", "h:mm:ss"], rows)
+
+
+def _hms(seconds: float) -> str:
+    whole = int(round(seconds))
+    return f"{whole // 3600}:{whole % 3600 // 60:02d}:{whole % 60:02d}"
+
+
+def _figure_links(out: Path, names: Sequence[tuple[str, str]]) -> str:
+    return "".join(f"![{alt}]({name})\n\n" for name, alt in names if (out / name).is_file())
+
+
+def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None,
+                 control: Mapping[str, Any] | None, timing_s: Mapping[str, float],
+                 config: Mapping[str, Any], extra_sections: Sequence[str] | None = None) -> None:
+    """Write ``report.md`` and ``results.json`` for a finished run.
+
+    Args:
+        out_dir: The run's output folder (where the tables and figures are).
+        profile: Run profile (``paper``, ``quick`` ...).
+        ma: The dict returned by :func:`write_ma_outputs` (None: not run).
+        control: The dict returned by :func:`write_control_outputs` (None: not run).
+        timing_s: Stage name -> wall time [s], in run order.
+        config: The resolved configuration tree (``vaicam.config.to_dict``).
+        extra_sections: Markdown sections appended before the configuration.
+    """
+    out = Path(out_dir)
+    created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    parts = [f"# VAICAM reproduction report\n\n"
+             f"vaicam {vaicam.__version__} · profile `{profile}` · {created}\n\n"
+             "Absolute RMSEs depend on the simulator (the paper used Gazebo, this run "
+             "MuJoCo); compare the ratios η and the shapes of the curves.\n"]
+    parts.append("## Experiment I: model approximators (paper table `table:ma`)\n")
+    if ma is None:
+        parts.append("Not run.\n")
+    else:
+        parts.append("Next-force RMSE along the DFC-executed test trajectories, mean ± std "
+                     "per speed; η = SMA / DMA.\n\n" + ma_table_markdown(ma) + "\n"
+                     + _figure_links(out, [("fig_ma_rmse_vs_speed.png", "MA RMSE vs speed")]))
+    parts.append("## Experiment II: force control (paper table `table:results`)\n")
+    if control is None:
+        parts.append("Not run.\n")
+    else:
+        parts.append("Force-tracking RMSE over the line segment, mean ± std per speed; "
+                     "η DFC = DFC / VAICAM, η ORACLE = ORACLE / VAICAM.\n\n"
+                     + control_table_markdown(control) + "\n"
+                     + _figure_links(out, [("fig_control_rmse_vs_speed.png",
+                                            "control RMSE vs speed"),
+                                           (f"fig_force_tracking_{TRACE_SPEED_MPS:.2f}.png",
+                                            "force tracking at 0.20 m/s")]))
+    parts.append("## Wall time per stage\n\n" + _timing_table(timing_s))
+    parts += [section.rstrip("\n") + "\n" for section in (extra_sections or [])]
+    config_json = json.dumps(config, indent=2, allow_nan=False)
+    parts.append("## Configuration\n\n<details>\n<summary>Resolved configuration "
+                 "(config.json)</summary>\n\n```json\n" + config_json + "\n```\n\n</details>\n")
+    atomic_write_text(out / "report.md", "\n".join(parts))
+    atomic_write_json(out / "results.json",
+                      {"profile": profile, "ma": ma, "control": control,
+                       "timing_s": {k: float(v) for k, v in timing_s.items()}})
