@@ -271,8 +271,6 @@ def validate(cfg: VaicamConfig) -> None:
     if cfg.plant.contact_timeconst_s < 2 * cfg.plant.timestep_s:
         raise ConfigError("plant.contact_timeconst_s must be at least 2 * plant.timestep_s")
     e = cfg.episode
-    if e.speed_mps > 0 and e.length_m / 2 > 0.6 + 1e-9 and abs(e.line_y_center_m) > 1e-9:
-        raise ConfigError("episode: a line longer than 1.2 m must be centred at y = 0")
     if abs(e.line_y_center_m) + e.length_m / 2 > 0.6 + 1e-9 and e.speed_mps > 0:
         raise ConfigError(
             f"episode: the line reaches |y| = {abs(e.line_y_center_m) + e.length_m / 2:.3f} m; "

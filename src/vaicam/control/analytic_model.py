@@ -60,11 +60,13 @@ class SpringForcePredictor:
         if not (math.isfinite(k_npm) and k_npm > 0.0):
             raise ConfigError(f"SpringForcePredictor: k_npm must be finite and > 0, got {k_npm!r}")
         if not math.isfinite(z_surface_m):
-            raise ConfigError(f"SpringForcePredictor: z_surface_m must be finite, got {z_surface_m!r}")
+            raise ConfigError(
+                f"SpringForcePredictor: z_surface_m must be finite, got {z_surface_m!r}")
         if not (0.0 < response <= 1.0):
             raise ConfigError(f"SpringForcePredictor: response must be in (0, 1], got {response!r}")
         if not (math.isfinite(spread_n) and spread_n >= 0.0):
-            raise ConfigError(f"SpringForcePredictor: spread_n must be finite and >= 0, got {spread_n!r}")
+            raise ConfigError(
+                f"SpringForcePredictor: spread_n must be finite and >= 0, got {spread_n!r}")
         self.layout = _resolve_layout(layout)
         self.k_npm = float(k_npm)
         self.z_surface_m = float(z_surface_m)

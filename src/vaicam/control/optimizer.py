@@ -31,13 +31,16 @@ Search modes (``OptimizerConfig.search``):
   next to a kink or at ``+-rho``. The search therefore:
 
   1. evaluates a coarse, evenly spaced subset of the grid (both ends, ``r = 0``)
-     plus the grid point(s) of the beta kink, in one call;
-  2. for every sign change of ``h`` between neighbouring coarse points, estimates
-     the root by the secant and evaluates the dense grid points around it (inside
-     the bracket); if the coarse best is not next to a root it also evaluates its
-     two grid neighbours; one call;
-  3. while the best point has an unevaluated grid neighbour, evaluates it (discrete
-     descent, at most ``max_descent_passes`` calls, usually none).
+     plus the grid point(s) of the beta kink, in one batched call;
+  2. refinement passes (one batched call each) over the gaps between evaluated
+     points: for every sign change of ``h`` it evaluates the dense points
+     ``floor(p) - 1 .. floor(p) + 2`` around the secant (regula falsi) root
+     estimate ``p``; in a gap next to the best point without a sign change it looks
+     for a kink of ``h`` itself (e.g. where the model predicts loss of contact) at
+     the intersection of the lines through the neighbouring gaps; and it evaluates
+     the best point's unevaluated grid neighbours (discrete descent). It stops when
+     a pass has nothing to add (usually after the first: ~10 of 61 evaluations in
+     ~2 calls), or after ``max_refine_passes``.
 
   All candidates are dense-grid points and ties break towards the lower index, as
   ``np.argmin`` does in 'dense' mode, so both modes give the same answer whenever
@@ -77,7 +80,9 @@ class ResidualOptimizer:
             ``cfg.grid_points`` candidates per call.
         coarse_points: Size of the evenly spaced first pass of 'coarse_to_fine'
             (>= 3; both ends and ``r = 0`` are always included).
-        max_descent_passes: Bound on the extra neighbour passes of 'coarse_to_fine'.
+        max_refine_passes: Bound on the refinement calls of 'coarse_to_fine' per step.
+        warm_start: 'coarse_to_fine' also evaluates the beta kink's grid neighbours in
+            the first pass (closed loop: usually one predictor call per step).
 
     Attributes (after each :meth:`step`):
         last_ok: False if the step fell back (non-finite input or prediction).
@@ -88,15 +93,16 @@ class ResidualOptimizer:
         n_evals: Candidates evaluated by the predictor in this step.
         n_predictor_calls: Predictor calls in this step.
 
-    Allocation-free per step: the grid, the Omega_k table/row, candidate indices,
-    candidate setpoints, predictions, spreads, residuals h and costs are all
-    preallocated here, and :meth:`step` only writes into them (``out=`` arguments,
-    ``np.take(..., mode='clip')`` which does not buffer); what remains per step are
-    transient Python scalars, slice views and a short list of candidate indices.
+    Allocation-free per step: every array buffer (grid, Omega_k table/row,
+    candidate setpoints, predictions, spreads, costs) and the per-grid-point
+    bookkeeping lists are preallocated here, and :meth:`step` only writes into them
+    (``out=`` arguments); what remains per step are transient Python floats,
+    slice views and short lists of candidate indices (no growth: see the tests).
     """
 
     def __init__(self, cfg: OptimizerConfig, predictor: ForcePredictor, *,
-                 coarse_points: int = 7, max_refine_passes: int = 5) -> None:
+                 coarse_points: int = 7, max_refine_passes: int = 5,
+                 warm_start: bool = True) -> None:
         n = int(cfg.grid_points)
         if n < 3 or n % 2 == 0:
             raise ConfigError(f"optimizer.grid_points must be odd and >= 3, got {n}")
@@ -130,6 +136,7 @@ class ResidualOptimizer:
         self._setpoint_mode = cfg.beta_mode == "setpoint"
         self._dense = cfg.search == "dense"
         self._max_refine = int(max_refine_passes)
+        self._warm = 1 if warm_start else 0
 
         # Candidate grid B_rho: exact ends +-rho and exact 0 at the centre.
         grid = np.linspace(-self._rho_m, self._rho_m, n)
@@ -138,8 +145,9 @@ class ResidualOptimizer:
         self._grid_list: list[float] = grid.tolist()
         self._cell_m = 2.0 * self._rho_m / (n - 1)
         self._alpha_r2 = self._alpha * grid * grid            # alpha r^2 [N]
+        self._alpha_r2_list: list[float] = self._alpha_r2.tolist()
         self._omega_table: np.ndarray | None = None
-        if not self._setpoint_mode and n * n <= _OMEGA_TABLE_MAX_ENTRIES:
+        if self._dense and not self._setpoint_mode and n * n <= _OMEGA_TABLE_MAX_ENTRIES:
             # Row i: Omega_k(r) for r*(k-1) = grid[i]  (eq. omega_k).
             self._omega_table = self._alpha_r2[None, :] + self._beta * np.abs(
                 grid[None, :] - grid[:, None])
@@ -149,10 +157,7 @@ class ResidualOptimizer:
         self._z = np.empty(n)                     # candidate setpoints [m]
         self._mean = np.empty(n)                  # f_hat [N]
         self._spread = np.empty(n)                # predictor spread [N]
-        self._h = np.empty(n)                     # f_hat - f_ref [N]
-        self._reg = np.empty(n)                   # Omega_k at the candidates [N]
         self._cost = np.empty(n)                  # L_k [N]
-        self._idx = np.empty(n, dtype=np.intp)    # candidate grid indices
         self._stamp = [0] * n                     # == self._sid: evaluated this step
         self._h_list = [0.0] * n                  # h at the grid points evaluated this step
         self._sid = 0
@@ -186,6 +191,29 @@ class ResidualOptimizer:
         self.last_z_cmd_m = math.nan
         self.n_evals = 0
         self.n_predictor_calls = 0
+
+    def set_previous(self, r_prev_m: float, x_c_prev_m: float | None = None) -> None:
+        """Set the previous decision (warm start, e.g. when the optimizer takes over).
+
+        Args:
+            r_prev_m: ``r*(k-1)`` [m]; snapped to the nearest grid point (clipped to
+                ``[-rho, rho]``), as every residual the optimizer itself chooses is one.
+            x_c_prev_m: ``x_c*(k-1)`` [m] for 'setpoint' mode; None = none yet (the
+                next step then uses ``x_c*(k-1) = x_f``).
+        """
+        if not math.isfinite(r_prev_m):
+            raise ValueError(f"r_prev_m must be finite, got {r_prev_m!r}")
+        i = round((r_prev_m + self._rho_m) / self._cell_m)
+        self._i_prev = min(max(int(i), 0), self._n - 1)
+        self._r_prev = self._grid_list[self._i_prev]
+        if x_c_prev_m is None:
+            self._x_c_prev = math.nan
+            self._has_prev = False
+        else:
+            if not math.isfinite(x_c_prev_m):
+                raise ValueError(f"x_c_prev_m must be finite, got {x_c_prev_m!r}")
+            self._x_c_prev = float(x_c_prev_m)
+            self._has_prev = True
 
     @property
     def r_prev_m(self) -> float:
@@ -227,9 +255,10 @@ class ResidualOptimizer:
             kink_m = (self._x_c_prev - x_f) if self._has_prev else 0.0
         else:
             kink_m = self._r_prev
-        omega = self._regularizer(kink_m)
-        ok = (self._search_dense(state, x_f, f_ref, omega) if self._dense
-              else self._search_coarse_to_fine(state, x_f, f_ref, omega, kink_m))
+        if self._dense:
+            ok = self._search_dense(state, x_f, f_ref, self._regularizer(kink_m))
+        else:
+            ok = self._search_coarse_to_fine(state, x_f, f_ref, kink_m)
         if not ok or not math.isfinite(self._b_spread):
             return self._fallback(x_f)
         b = self._b_i
@@ -284,52 +313,59 @@ class ResidualOptimizer:
         return True
 
     def _eval(self, cand: list[int], state: np.ndarray, x_f: float, f_ref: float,
-              omega: np.ndarray) -> bool:
-        """Evaluate the (ascending) grid indices ``cand``; update the step's best."""
+              kink_m: float) -> bool:
+        """Evaluate the (ascending) grid indices ``cand``; update the step's best.
+
+        A handful of candidates is cheaper in plain Python floats than in a dozen
+        numpy calls; every operation is the same IEEE operation as in 'dense' mode
+        (``z = r + x_f``, ``L = |f_hat - f_ref| + (alpha r^2 + beta |r - kink|)``), so the
+        two modes compute bit-identical costs for identical predictions.
+        """
         k = len(cand)
-        idx = self._idx
+        z = self._z
+        gl = self._grid_list
         for j, i in enumerate(cand):
-            idx[j] = i
-        iv = idx[:k]
-        z = self._z[:k]
-        np.take(self._grid, iv, out=z, mode="clip")
-        np.add(z, x_f, out=z)
-        self._predict(state, z, self._mean, self._spread)
+            z[j] = gl[i] + x_f
+        self._predict(state, z[:k], self._mean, self._spread)
         self.n_evals += k
         self.n_predictor_calls += 1
-        h = self._h[:k]
-        c = self._cost[:k]
-        reg = self._reg[:k]
-        np.subtract(self._mean[:k], f_ref, out=h)
-        np.abs(h, out=c)
-        np.take(omega, iv, out=reg, mode="clip")
-        np.add(c, reg, out=c)
-        if not math.isfinite(c.sum()):
-            return False
+        ar2 = self._alpha_r2_list
+        beta = self._beta
         hv = self._h_list
-        for j, hj in enumerate(h.tolist()):
-            hv[cand[j]] = hj
-        j = int(c.argmin())
-        cj = float(c[j])
-        i = cand[j]
-        if cj < self._b_cost or (cj == self._b_cost and i < self._b_i):
-            self._b_i = i
-            self._b_cost = cj
-            self._b_mean = float(self._mean[j])
-            self._b_spread = float(self._spread[j])
+        b_cost = self._b_cost
+        b_i = self._b_i
+        b_j = -1
+        total = 0.0
+        for j, f_hat in enumerate(self._mean[:k].tolist()):
+            i = cand[j]
+            h = f_hat - f_ref
+            hv[i] = h
+            c = abs(h) + (ar2[i] + beta * abs(gl[i] - kink_m))
+            total += c
+            if c < b_cost or (c == b_cost and i < b_i):
+                b_cost = c
+                b_i = i
+                b_j = j
+        if not math.isfinite(total):
+            return False
+        if b_j >= 0:
+            self._b_i = b_i
+            self._b_cost = b_cost
+            self._b_mean = float(self._mean[b_j])
+            self._b_spread = float(self._spread[b_j])
         return True
 
-    def _window(self, p: float, ia: int, ib: int, sid: int, out: list[int]) -> None:
-        """Queue the unevaluated grid points ``floor(p) - 1 .. floor(p) + 2`` inside (ia, ib)."""
+    def _window(self, p: float, sid: int, out: list[int]) -> None:
+        """Queue the unevaluated grid points ``floor(p) - 1 .. floor(p) + 2`` (p >= 0)."""
         f = int(p)
         stamp = self._stamp
-        for i in range(max(f - 1, ia + 1), min(f + 2, ib - 1) + 1):
+        for i in range(max(f - 1, 0), min(f + 2, self._n - 1) + 1):
             if stamp[i] != sid:
                 stamp[i] = sid
                 out.append(i)
 
     def _search_coarse_to_fine(self, state: np.ndarray, x_f: float, f_ref: float,
-                               omega: np.ndarray, kink_m: float) -> bool:
+                               kink_m: float) -> bool:
         n = self._n
         stamp = self._stamp
         hv = self._h_list
@@ -342,15 +378,24 @@ class ResidualOptimizer:
         ev = self._coarse.copy()
         for i in ev:
             stamp[i] = sid
-        p = (kink_m + self._rho_m) / self._cell_m
-        if 0.0 <= p <= n - 1:
-            lo = int(p)
-            for i in (lo, lo + 1) if (p > lo and lo + 1 < n) else (lo,):
+        # With warm_start also their grid neighbours: in closed loop the optimum moves
+        # by less than a cell per step, so pass 1 usually already brackets it.
+        w = self._warm
+        lo, hi = n, -1                                  # empty unless the kink is near the grid
+        if not self._setpoint_mode:
+            lo = hi = self._i_prev
+        else:
+            p = (kink_m + self._rho_m) / self._cell_m   # fractional grid index of the kink
+            if -1.0 < p < n:
+                lo = math.floor(p)
+                hi = lo + 1 if p > lo else lo
+        if lo <= hi:
+            for i in range(max(lo - w, 0), min(hi + w, n - 1) + 1):
                 if stamp[i] != sid:
                     stamp[i] = sid
                     ev.append(i)
             ev.sort()
-        if not self._eval(ev, state, x_f, f_ref, omega):
+        if not self._eval(ev, state, x_f, f_ref, kink_m):
             return False
 
         # Refinement passes over the gaps between evaluated points (ev, ascending).
@@ -369,7 +414,7 @@ class ResidualOptimizer:
                 hb = hv[ib]
                 if ha * hb < 0.0:
                     # Root of h = f_hat - f_ref: secant (regula falsi) estimate.
-                    self._window(ia + d * ha / (ha - hb), ia, ib, sid, fine)
+                    self._window(ia + d * ha / (ha - hb), sid, fine)
                     if b == ia or b == ib:
                         b_at_root = True
                 elif (b == ia or b == ib) and 0 < j < m - 2:
@@ -382,7 +427,7 @@ class ResidualOptimizer:
                     if abs(ds) > _KINK_REL_SLOPE_CHANGE * (abs(s_l) + abs(s_r)):
                         t = ((hb - ha) / d - s_r) / ds
                         if 0.0 < t < 1.0:
-                            self._window(ia + d * t, ia, ib, sid, fine)
+                            self._window(ia + d * t, sid, fine)
             if not b_at_root:
                 # Discrete descent: the best must have both grid neighbours evaluated.
                 for i in (b - 1, b + 1):
@@ -392,7 +437,7 @@ class ResidualOptimizer:
             if not fine:
                 break
             fine.sort()
-            if not self._eval(fine, state, x_f, f_ref, omega):
+            if not self._eval(fine, state, x_f, f_ref, kink_m):
                 return False
             ev += fine
             ev.sort()
@@ -407,7 +452,8 @@ def time_step(opt: ResidualOptimizer, n: int = 2000, *, state: np.ndarray | None
     so that the search has to move. ``state`` defaults to zeros with ``f_z = f_ref_n``.
 
     Returns:
-        ``{"p50_us", "p99_us", "mean_us", "mean_n_evals"}`` (per step).
+        ``{"p50_us", "p99_us", "mean_us", "mean_n_evals", "mean_n_predictor_calls"}``
+        (per step).
     """
     if state is None:
         state = np.zeros(opt.predictor.layout.n_state)
@@ -415,6 +461,7 @@ def time_step(opt: ResidualOptimizer, n: int = 2000, *, state: np.ndarray | None
     f_ref = (f_ref_n + f_amp_n * np.sin(2.0 * np.pi * np.arange(n) / 500.0)).tolist()
     t_ns = np.empty(n, dtype=np.int64)
     evals = 0
+    calls = 0
     opt.reset()
     clock = time.perf_counter_ns
     step = opt.step
@@ -423,6 +470,8 @@ def time_step(opt: ResidualOptimizer, n: int = 2000, *, state: np.ndarray | None
         step(state, x_f_m, f_ref[k])
         t_ns[k] = clock() - t0
         evals += opt.n_evals
+        calls += opt.n_predictor_calls
     t_us = t_ns / 1e3
     return {"p50_us": float(np.percentile(t_us, 50)), "p99_us": float(np.percentile(t_us, 99)),
-            "mean_us": float(t_us.mean()), "mean_n_evals": evals / n}
+            "mean_us": float(t_us.mean()), "mean_n_evals": evals / n,
+            "mean_n_predictor_calls": calls / n}

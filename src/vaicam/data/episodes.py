@@ -295,6 +295,11 @@ def _entry_path(dataset_dir: Path, entry: Mapping[str, Any]) -> Path:
     return dataset_dir / rel
 
 
+_RESERVED_MANIFEST_KEYS = frozenset({
+    "format", "format_version", "package_version", "created_utc", "protocol", "profile",
+    "seed", "columns", "n_episodes", "total_rows", "config", "episodes"})
+
+
 def write_manifest(dataset_dir: str | Path, protocol: str, profile: str, seed: int,
                    episodes: Sequence[Mapping[str, Any]], config: Mapping[str, Any],
                    extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -315,6 +320,10 @@ def write_manifest(dataset_dir: str | Path, protocol: str, profile: str, seed: i
         The manifest as written.
     """
     root = Path(dataset_dir)
+    clash = sorted(set(extra or {}) & _RESERVED_MANIFEST_KEYS)
+    if clash:
+        raise DatasetError(f"dataset {root}: extra manifest entries may not replace "
+                           f"{', '.join(clash)}")
     entries, seen = [], set()
     for i, ep in enumerate(episodes):
         for key in ("file", "params", "split"):

@@ -1,0 +1,166 @@
+"""Experiment tables, figures and report (vaicam.experiments.report)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+import vaicam
+from vaicam.errors import VaicamError
+from vaicam.experiments.report import (
+    PAPER_CONTROL,
+    PAPER_MA,
+    PAPER_SPEEDS_MPS,
+    write_control_outputs,
+    write_ma_outputs,
+    write_report,
+)
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def hand_made_ma() -> tuple[list[float], list[list[float]], list[list[float]]]:
+    speeds = [0.01, 0.2, 0.5]
+    sma = [[0.01, 0.03], [0.04, 0.04, 0.04], [0.1, 0.2]]
+    dma = [[0.02, 0.02], [0.02, 0.01, 0.03], [0.05, 0.05]]
+    return speeds, sma, dma
+
+
+def hand_made_control() -> tuple[list[float], dict[str, list[list[float]]]]:
+    speeds = [0.01, 0.2, 0.5]
+    rmse = {"dfc": [[2.0, 2.2], [3.0, 3.0], [4.0, 5.0]],
+            "oracle": [[2.5, 2.5], [4.0, 2.0], [6.0, 6.0]],
+            "vaicam": [[2.0, 2.0], [2.0, 2.0], [3.0, 3.0]]}
+    return speeds, rmse
+
+
+def test_paper_tables_have_all_eleven_rows():
+    assert PAPER_SPEEDS_MPS == (0.01, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
+    for values in (PAPER_MA["rmse_sma_n"], PAPER_MA["rmse_dma_n"], PAPER_MA["eta"],
+                   PAPER_CONTROL["eta_dfc"], PAPER_CONTROL["eta_oracle"],
+                   *PAPER_CONTROL["rmse_n"].values()):
+        assert len(values) == 11
+    # the paper's eta is the ratio of its own columns; its RMSEs are printed with 3-4
+    # significant digits, so the ratio of the printed values agrees to ~0.5 %
+    np.testing.assert_allclose(np.divide(PAPER_MA["rmse_sma_n"], PAPER_MA["rmse_dma_n"]),
+                               PAPER_MA["eta"], rtol=6e-3)
+    rmse = PAPER_CONTROL["rmse_n"]
+    np.testing.assert_allclose(np.divide(rmse["dfc"], rmse["vaicam"]),
+                               PAPER_CONTROL["eta_dfc"], rtol=6e-3)
+    np.testing.assert_allclose(np.divide(rmse["oracle"], rmse["vaicam"]),
+                               PAPER_CONTROL["eta_oracle"], rtol=6e-3)
+
+
+def test_ma_outputs_statistics_and_files(tmp_path):
+    speeds, sma, dma = hand_made_ma()
+    ma = write_ma_outputs(tmp_path, speeds, sma, dma)
+    for name in ("table_ma.csv", "table_ma.md", "ma.json"):
+        assert (tmp_path / name).is_file()
+    assert (tmp_path / "fig_ma_rmse_vs_speed.png").read_bytes()[:8] == PNG_MAGIC
+    assert json.loads((tmp_path / "ma.json").read_text()) == ma
+    for key in ("speeds_mps", "rmse_sma_n", "rmse_dma_n", "std_sma_n", "std_dma_n", "eta"):
+        assert len(ma[key]) == 3, key
+    np.testing.assert_allclose(ma["rmse_sma_n"], [0.02, 0.04, 0.15])
+    np.testing.assert_allclose(ma["rmse_dma_n"], [0.02, 0.02, 0.05])
+    np.testing.assert_allclose(ma["std_sma_n"], [0.01, 0.0, 0.05], atol=1e-15)
+    np.testing.assert_allclose(ma["eta"], [1.0, 2.0, 3.0])
+    assert ma["n_traj"] == {"sma": [2, 3, 2], "dma": [2, 3, 2]}
+    rows = list(csv.DictReader((tmp_path / "table_ma.csv").open()))
+    assert len(rows) == 3 and float(rows[1]["eta"]) == pytest.approx(2.0)
+    assert rows[1]["paper_eta"] == "1.511"
+
+
+def test_ma_markdown_has_the_papers_numbers_beside_ours(tmp_path):
+    speeds = list(PAPER_SPEEDS_MPS)
+    write_ma_outputs(tmp_path, speeds, [[0.123456]] * 11, [[0.0123456]] * 11)
+    md = (tmp_path / "table_ma.md").read_text()
+    assert "| Velocity [m/s] | SMA RMSE [N] | DMA RMSE [N] | η |" in md
+    for figure in ("0.0154", "0.0397", "0.3877", "0.104", "0.0188", "5.5422", "2.7628"):
+        assert figure in md
+    assert "0.1235 ± 0 | 0.01235 ± 0 | 10 |" in md  # 4 significant digits
+
+
+def test_control_outputs_eta_and_files(tmp_path):
+    speeds, rmse = hand_made_control()
+    t = np.linspace(0.0, 3.0, 300)
+    f_ref = 12.0 + 4.0 * np.sin(2 * np.pi * 0.3 * t)
+    trace = {"t_s": t, "f_ref_n": f_ref, "speed_mps": 0.2,
+             "oracle": {"t_s": t, "f_z_n": f_ref + 0.5}, "vaicam": {"t_s": t, "f_z_n": f_ref}}
+    control = write_control_outputs(tmp_path, speeds, rmse, trace)
+    for name in ("table_control.csv", "table_control.md", "control.json"):
+        assert (tmp_path / name).is_file()
+    for name in ("fig_control_rmse_vs_speed.png", "fig_force_tracking_0.20.png"):
+        assert (tmp_path / name).read_bytes()[:8] == PNG_MAGIC
+    assert json.loads((tmp_path / "control.json").read_text()) == control
+    assert set(control) >= {"speeds_mps", "rmse_n", "std_n", "eta_dfc", "eta_oracle"}
+    assert list(control["rmse_n"]) == ["dfc", "oracle", "vaicam"]
+    np.testing.assert_allclose(control["rmse_n"]["dfc"], [2.1, 3.0, 4.5])
+    np.testing.assert_allclose(control["std_n"]["oracle"], [0.0, 1.0, 0.0])
+    np.testing.assert_allclose(control["eta_dfc"], [1.05, 1.5, 1.5])
+    np.testing.assert_allclose(control["eta_oracle"], [1.25, 1.5, 2.0])
+
+
+def test_control_markdown_has_the_papers_numbers(tmp_path):
+    speeds, rmse = hand_made_control()
+    write_control_outputs(tmp_path, speeds, rmse)
+    md = (tmp_path / "table_control.md").read_text()
+    assert md.count("\n| 0.") == 3
+    assert "| Velocity [m/s] | DFC [N] | ORACLE [N] | VAICAM [N] | η DFC | η ORACLE |" in md
+    for figure in ("2.0579", "2.1222", "2.0676", "0.9953", "1.0264",  # 0.01 m/s
+                   "3.5081", "1.695", "3.3923", "5.4201", "2.8123", "1.9273"):
+        assert figure in md
+    assert not (tmp_path / "fig_force_tracking_0.20.png").exists()
+
+
+def test_missing_and_extra_controllers(tmp_path):
+    speeds, rmse = hand_made_control()
+    rmse["hybrid"] = rmse.pop("oracle")
+    control = write_control_outputs(tmp_path, speeds, rmse)
+    assert list(control["rmse_n"]) == ["dfc", "vaicam", "hybrid"]
+    assert control["eta_oracle"] == [None, None, None]
+    md = (tmp_path / "table_control.md").read_text()
+    assert "HYBRID [N]" in md and "| — |" in md
+
+
+def test_inputs_are_validated(tmp_path):
+    speeds, sma, dma = hand_made_ma()
+    with pytest.raises(VaicamError, match="3 speeds"):
+        write_ma_outputs(tmp_path, speeds, sma[:2], dma)
+    with pytest.raises(VaicamError, match="finite"):
+        write_ma_outputs(tmp_path, speeds, [[0.1], [float("nan")], [0.2]], dma)
+    with pytest.raises(VaicamError, match="non-empty"):
+        write_ma_outputs(tmp_path, speeds, [[0.1], [], [0.2]], dma)
+
+
+def test_report_and_results_json(tmp_path):
+    speeds, sma, dma = hand_made_ma()
+    ma = write_ma_outputs(tmp_path, speeds, sma, dma)
+    speeds, rmse = hand_made_control()
+    control = write_control_outputs(tmp_path, speeds, rmse)
+    config = {"plant": {"timestep_s": 0.001}, "optimizer": {"alpha": 25.0}}
+    timing = {"collect": 12.5, "train": 3725.0}
+    write_report(tmp_path, "quick", ma, control, timing, config, ["## Notes\n\nAll good."])
+    md = (tmp_path / "report.md").read_text()
+    assert f"vaicam {vaicam.__version__}" in md and "profile `quick`" in md
+    assert "![MA RMSE vs speed](fig_ma_rmse_vs_speed.png)" in md
+    assert "(fig_control_rmse_vs_speed.png)" in md
+    assert "fig_force_tracking" not in md  # no trace was drawn
+    assert "| collect | 12.5 | 0:00:12 |" in md and "1:02:05" in md
+    assert "## Notes\n\nAll good." in md
+    assert "<details>" in md and '"alpha": 25.0' in md
+    for figure in ("0.0397", "0.3877", "5.5422", "2.0579", "1.9273"):
+        assert figure in md
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results) == {"profile", "ma", "control", "timing_s"}
+    assert results["ma"] == ma and results["control"] == control
+    assert results["timing_s"] == timing and results["profile"] == "quick"
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_report_with_an_experiment_not_run(tmp_path):
+    write_report(tmp_path, "quick", None, None, {}, {})
+    assert "Not run." in (tmp_path / "report.md").read_text()
+    assert json.loads((tmp_path / "results.json").read_text())["ma"] is None
