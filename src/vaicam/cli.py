@@ -80,6 +80,76 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _workers_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _positive_workers(args: argparse.Namespace) -> int | None:
+    if args.workers is not None and args.workers < 1:
+        raise VaicamError(f"--workers must be >= 1, got {args.workers}")
+    return args.workers
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from vaicam.data.collect import collect
+
+    cfg = resolve_config(args)
+    m = collect(args.protocol, args.profile, args.out, seed=args.seed_dataset,
+                workers=_positive_workers(args), cfg=cfg, progress=not args.no_progress)
+    print(f"collected {m['n_episodes']} episodes ({m['total_rows']} rows) -> {args.out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from vaicam.ma.pipeline import train_model
+
+    cfg = resolve_config(args)
+    if args.epochs is not None:
+        from vaicam.config import override
+
+        cfg = override(cfg, "ensemble", epochs=args.epochs)
+    h = train_model(args.data, args.state, args.out, cfg=cfg, seed=args.seed_model,
+                    progress=not args.no_progress)
+    print(f"trained {args.state} ensemble on {h['n_train']} transitions: best val loss "
+          f"{h['best_val_loss']:.4g} at epoch {h['best_epoch'] + 1}, {h['wall_time_s']:.1f} s "
+          f"-> {args.out}")
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from vaicam.io import ensure_writable_dir
+
+    ensure_writable_dir(args.out)
+    if args.which == "ma":
+        from vaicam.experiments.experiment_ma import run_experiment_ma
+        from vaicam.experiments.report import ma_table_markdown
+
+        ma = run_experiment_ma(args.sma, args.dma, args.test, args.out)
+        print(ma_table_markdown(ma))
+    else:
+        from vaicam.experiments.experiment_control import run_experiment_control
+        from vaicam.experiments.report import control_table_markdown
+
+        control = run_experiment_control(args.sma, args.dma, args.test, args.out,
+                                         workers=_positive_workers(args),
+                                         progress=not args.no_progress)
+        print(control_table_markdown(control))
+    print(f"-> {args.out}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from vaicam.experiments.reproduce import reproduce
+
+    cfg = resolve_config(args)
+    reproduce(args.profile, args.out, seed=args.seed_dataset, workers=_positive_workers(args),
+              fresh=args.fresh, cfg=cfg, progress=not args.no_progress)
+    print(f"report: {Path(args.out) / 'report.md'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="vaicam", description=(
         "Learned force control on a simulated Franka Panda: DFC, ORACLE and VAICAM "
@@ -93,6 +163,44 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", action="store_true", help="also write episode.png")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
+
+    c = sub.add_parser("collect", help="collect a dataset with the base controller (DFC)")
+    c.add_argument("--protocol", choices=("sma", "dma", "test"), required=True)
+    c.add_argument("--profile", choices=("quick", "paper"), default="paper")
+    c.add_argument("--out", type=Path, required=True, help="dataset folder")
+    c.add_argument("--seed", dest="seed_dataset", type=int, default=0, help="protocol seed")
+    c.add_argument("--config", type=Path, help="JSON config (plant, gains ...)")
+    _workers_flag(c)
+    c.set_defaults(func=cmd_collect)
+
+    t = sub.add_parser("train", help="train the model-approximator ensemble on a dataset")
+    t.add_argument("--data", type=Path, required=True, help="dataset folder from vaicam collect")
+    t.add_argument("--state", choices=("sma", "dma"), required=True,
+                   help="state layout: sma = (z, zdot, f_z), dma = (z, zdot, v, f_z)")
+    t.add_argument("--out", type=Path, required=True, help="model folder")
+    t.add_argument("--epochs", type=int, help="override ensemble.epochs")
+    t.add_argument("--seed", dest="seed_model", type=int, default=0)
+    t.add_argument("--config", type=Path, help="JSON config (ensemble section)")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("experiment", help="Experiment I (ma) or II (control)")
+    e.add_argument("which", choices=("ma", "control"))
+    e.add_argument("--sma", type=Path, required=True, help="SMA model folder")
+    e.add_argument("--dma", type=Path, required=True, help="DMA model folder")
+    e.add_argument("--test", type=Path, required=True, help="test dataset folder")
+    e.add_argument("--out", type=Path, required=True)
+    _workers_flag(e)
+    e.set_defaults(func=cmd_experiment)
+
+    r = sub.add_parser("reproduce", help="the whole study: datasets, models, Experiments I+II")
+    r.add_argument("--profile", choices=("quick", "paper"), default="paper")
+    r.add_argument("--out", type=Path, default=Path("results/paper"))
+    r.add_argument("--fresh", action="store_true", help="delete OUT and start over")
+    r.add_argument("--seed", dest="seed_dataset", type=int, default=0)
+    r.add_argument("--config", type=Path, help="JSON config applied to every stage")
+    _workers_flag(r)
+    r.set_defaults(func=cmd_reproduce)
 
     for register in _EXTRA_COMMANDS:
         register(sub)

@@ -82,7 +82,8 @@ class DFCConfig:
     contact_confirm_s: float = _f(0.02, lo=0.0, hi=1.0)
     approach_height_m: float = _f(0.005, lo=0.0, hi=0.2, doc="tip start height above the table")
     approach_speed_mps: float = _f(0.005, lo=0.001, hi=0.5)
-    settle_s: float = _f(1.0, lo=0.0, hi=20.0, doc="force settling before the line starts")
+    settle_s: float = _f(1.5, lo=0.0, hi=20.0,
+                        doc="force settling before the line starts (~5 DFC time constants)")
 
 
 @dataclass(frozen=True)
@@ -145,6 +146,11 @@ class EpisodeConfig:
     force_freq_hz: float = _f(0.2, lo=0.0, hi=50.0)
     force_phase_rad: float = _f(0.0, lo=-10.0, hi=10.0)
     seed: int = _f(0, lo=0)
+    exploration_m: float = _f(0.0, lo=0.0, hi=0.02,
+                              doc="data collection: bound of a random piecewise-constant "
+                                  "residual added to the DFC output (0 = DFC alone)")
+    exploration_hold_s: tuple[float, ...] = _f((0.005, 0.05), lo=0.001, hi=10.0,
+                                               doc="min, max hold time of each exploration level")
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ class ForceTrackingController:
         self._has_v = layout is not None and "v_tan_mps" in layout.state_columns
         self.rho = cfg.optimizer.rho_m
         self._confirm_steps = max(1, round(cfg.dfc.contact_confirm_s / self.dt))
+        self.exploration: np.ndarray | None = None  # per-contact-step residual (data collection)
         self.reset(0.0)
 
     def reset(self, z_start_m: float) -> None:
@@ -56,6 +57,7 @@ class ForceTrackingController:
         self._above = 0
         self.measurement_faults = 0
         self.fallback_steps = 0
+        self._k_contact = 0
         if self.optimizer is not None:
             self.optimizer.reset()
 
@@ -87,6 +89,9 @@ class ForceTrackingController:
                 self.fallback = True
                 self.fallback_steps += 1
             self.spread = self.optimizer.last_spread_n if not self.fallback else float("nan")
+        elif self.exploration is not None:
+            r = self.exploration[min(self._k_contact, self.exploration.size - 1)]
+        self._k_contact += 1
         self.x_f = x_f
         self.residual = r
         self.z_cmd = x_f + r

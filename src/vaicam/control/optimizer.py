@@ -46,16 +46,18 @@ Search modes (``OptimizerConfig.search``):
   ``np.argmin`` does in 'dense' mode, so both modes give the same answer whenever
   the dense minimiser is among the evaluated points.
 
-Fallback: if the inputs or any evaluated prediction are non-finite, ``step`` returns
-``r = 0.0`` (the caller commands ``x_f``: DFC alone for this step), sets ``last_ok``
-False and leaves ``r*(k-1)`` / ``x_c*(k-1)`` unchanged, so the next successful
-step is regularised towards the last trustworthy decision rather than to garbage.
+Fallback: if ``x_f``, ``f_ref``, any evaluated ``f_hat`` or the spread at the chosen
+candidate is non-finite, ``step`` returns ``r = 0.0`` (the caller commands ``x_f``:
+DFC alone for this step), sets ``last_ok`` False and leaves ``r*(k-1)`` /
+``x_c*(k-1)`` unchanged, so the next successful step is regularised towards the last
+trustworthy decision rather than to garbage.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from array import array
 
 import numpy as np
 
@@ -158,8 +160,10 @@ class ResidualOptimizer:
         self._mean = np.empty(n)                  # f_hat [N]
         self._spread = np.empty(n)                # predictor spread [N]
         self._cost = np.empty(n)                  # L_k [N]
-        self._stamp = [0] * n                     # == self._sid: evaluated this step
-        self._h_list = [0.0] * n                  # h at the grid points evaluated this step
+        self._ones = np.ones(n)                   # finiteness check by dot (no reduce buffer)
+        # C arrays, not lists: storing into them keeps no Python objects alive.
+        self._stamp = array("q", bytes(8 * n))    # == self._sid: evaluated this step
+        self._h_list = array("d", bytes(8 * n))   # h at the grid points evaluated this step
         self._sid = 0
 
         coarse = {int(i) for i in np.round(np.linspace(0, n - 1, min(coarse_points, n)))}
@@ -303,7 +307,7 @@ class ResidualOptimizer:
         np.subtract(mean, f_ref, out=c)
         np.abs(c, out=c)
         np.add(c, omega, out=c)
-        if not math.isfinite(c.sum()):
+        if not math.isfinite(c.dot(self._ones)):     # costs >= 0: inf/NaN iff any is
             return False
         b = int(c.argmin())          # first minimum: ties go to the most negative r
         self._b_i = b
@@ -445,16 +449,22 @@ class ResidualOptimizer:
 
 
 def time_step(opt: ResidualOptimizer, n: int = 2000, *, state: np.ndarray | None = None,
-              x_f_m: float = 0.0, f_ref_n: float = 10.0, f_amp_n: float = 2.0) -> dict:
+              x_f_m: float | None = None, f_ref_n: float = 10.0, f_amp_n: float = 2.0) -> dict:
     """Time :meth:`ResidualOptimizer.step` over ``n`` steps with a moving force reference.
 
     The optimizer is reset first; ``f_ref`` follows ``f_ref_n + f_amp_n sin(2 pi k / 500)``
-    so that the search has to move. ``state`` defaults to zeros with ``f_z = f_ref_n``.
+    so that the search has to move (closed-loop-like: the optimum drifts slowly).
+    ``state`` defaults to zeros with ``f_z = f_ref_n``; ``x_f_m`` defaults to the
+    predictor's ``z_cmd_for_force_m(f_ref_n)`` where it has one (the analytic model),
+    else 0.0; choose it so that ``f_ref`` is reachable within ``x_f +- rho``.
 
     Returns:
         ``{"p50_us", "p99_us", "mean_us", "mean_n_evals", "mean_n_predictor_calls"}``
         (per step).
     """
+    if x_f_m is None:
+        inverse = getattr(opt.predictor, "z_cmd_for_force_m", None)
+        x_f_m = float(inverse(f_ref_n)) if callable(inverse) else 0.0
     if state is None:
         state = np.zeros(opt.predictor.layout.n_state)
         state[opt.predictor.layout.force_index] = f_ref_n

@@ -106,13 +106,13 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     imp.reset(q0)
     ctrl = ForceTrackingController(cfg, optimizer, layout)
     ctrl.reset(z0)
+    if e.exploration_m > 0 and optimizer is None:
+        ctrl.exploration = exploration_signal(cfg, n_steps_upper_bound(cfg, pos_ref, dt))
     safety = SafetyLayer(cfg.safety)
     safety.reset(plant.data.qfrc_bias[:7])
 
-    approach_max_s = cfg.dfc.approach_height_m / cfg.dfc.approach_speed_mps + 1.0
-    retract_s = 0.3
-    n_max = int(math.ceil((approach_max_s + cfg.dfc.settle_s + pos_ref.duration_s + retract_s)
-                          / dt)) + 2
+    approach_max_s = _approach_max_s(cfg)
+    n_max = n_steps_upper_bound(cfg, pos_ref, dt)
     cols = {k: np.zeros(n_max) for k in FLOAT_COLUMNS}
     bcols = {k: np.zeros(n_max, dtype=bool) for k in BOOL_COLUMNS}
     phase = np.zeros(n_max, dtype=np.int8)
@@ -129,6 +129,7 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     t_phase = 0.0  # time when the current phase began
     f_hold = f_ref_fn(0.0)
     retract_until = -1.0
+    retract_s = RETRACT_S
     bar = _progress_bar(progress, n_max * dt)
     wall0 = time.perf_counter()
 
@@ -217,6 +218,38 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     return EpisodeResult(out, metrics, cfg)
 
 
+RETRACT_S = 0.3
+
+
+def _approach_max_s(cfg: VaicamConfig) -> float:
+    return cfg.dfc.approach_height_m / cfg.dfc.approach_speed_mps + 1.0
+
+
+def n_steps_upper_bound(cfg: VaicamConfig, pos_ref, dt: float) -> int:
+    """Longest possible episode in steps (approach timeout + settle + motion + retract)."""
+    total = _approach_max_s(cfg) + cfg.dfc.settle_s + pos_ref.duration_s + RETRACT_S
+    return int(math.ceil(total / dt)) + 2
+
+
+def exploration_signal(cfg: VaicamConfig, n: int) -> np.ndarray:
+    """Random piecewise-constant residual in [-b, b] with random hold times (data collection).
+
+    The MA must learn how the next force responds to the commanded setpoint; with
+    the DFC alone the setpoint is a slow function of the force, so the data would
+    not show that response. Seeded by the episode seed (independent stream).
+    """
+    e = cfg.episode
+    rng = np.random.default_rng([e.seed, 0xE7])
+    lo, hi = (max(1, round(h / cfg.plant.timestep_s)) for h in e.exploration_hold_s)
+    out = np.empty(n)
+    k = 0
+    while k < n:
+        hold = int(rng.integers(lo, hi + 1))
+        out[k:k + hold] = rng.uniform(-e.exploration_m, e.exploration_m)
+        k += hold
+    return out
+
+
 def episode_metrics(c: dict[str, np.ndarray], cfg: VaicamConfig, status: str, wall_s: float,
                     safety: SafetyLayer, ctrl: ForceTrackingController) -> dict[str, Any]:
     """Metrics of one episode (RMSE over phase 2, the force-controlled motion segment)."""
@@ -227,7 +260,7 @@ def episode_metrics(c: dict[str, np.ndarray], cfg: VaicamConfig, status: str, wa
     # f_t / f_n from the noise-free F/T reading (tangential) and the contact normal force.
     ratio = c["f_t_n"][sliding] / np.maximum(c["f_z_true_n"][sliding], 1e-9)
     sc = safety.counters
-    return {
+    return _json_safe({
         "controller": cfg.episode.controller,
         "speed_mps": cfg.episode.speed_mps,
         "status": status,
@@ -248,7 +281,12 @@ def episode_metrics(c: dict[str, np.ndarray], cfg: VaicamConfig, status: str, wa
         "fallback_steps": ctrl.fallback_steps,
         "ft_ratio_mean": float(np.mean(ratio)) if ratio.size else float("nan"),
         "sliding_steps": int(sliding.sum()),
-    }
+    })
+
+
+def _json_safe(d: dict[str, Any]) -> dict[str, Any]:
+    """Non-finite floats become None (JSON has no NaN)."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
 def _progress_bar(enabled: bool, total_s: float):

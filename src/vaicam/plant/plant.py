@@ -94,6 +94,9 @@ class Plant:
         self.data.qpos[:7] = q0
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
+        # Hold the arm with gravity torques so the initial F/T reading is the static one.
+        self.data.ctrl[:7] = self.data.qfrc_bias[:7]
+        mujoco.mj_forward(self.model, self.data)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self._f_filt = 0.0

@@ -1,0 +1,160 @@
+"""Data-collection protocols: SMA, DMA and the 110-line test set (SPEC.md section 5).
+
+Each protocol is a list of :class:`EpisodePlan` drawn from a seeded generator
+(one ``SeedSequence`` child per episode), so the same seed gives the same
+dataset whatever the number of workers or the order in which episodes finish.
+
+``sma``   static waypoints on the table, sinusoidal force references with random
+          mean, amplitude and frequency, the amplitude exaggerated beyond what the
+          DFC tracks. 10 episodes (9 train / 1 validation) at ``paper``.
+``dma``   sinusoidal position references ``y = -A cos(2 pi f t)`` along the surface
+          whose speed sweeps ``[0, v_peak]``, with ``v_peak`` spread over
+          [0.15, 0.6] m/s across the 20 training episodes, so the whole test range
+          (0 to 0.5 m/s) is covered several times, at every phase of the exaggerated
+          force references; 30 s each (600 k transitions at 1 kHz before
+          subsampling, more than the ensemble needs — see ``EnsembleConfig``).
+          Validation: 11 episodes, one per test speed (``v_peak`` = that speed).
+``test``  110 straight lines of 1.2 m, 10 at each of the 11 test speeds, with
+          sinusoidal force references m in [8, 16] N, a in [2, 6] N, f in
+          [0.1, 0.5] Hz, random phase; executed with the DFC.
+
+Exploration (training data only): the SPEC's MA input is the z setpoint
+*actually commanded*. With the DFC alone that setpoint is a slow function of
+the force, so the data would never show how the next force responds to a
+different setpoint — exactly what the optimizer asks the model. A bounded random
+piecewise-constant residual (default +-3 mm = rho, held 5-50 ms) is therefore
+added to the DFC output while collecting SMA and DMA data
+(``episode.exploration_m``; set it to 0 for DFC-only data as in the paper's text).
+
+``quick`` keeps the structure and shrinks counts and durations so the whole
+pipeline runs in minutes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vaicam.errors import ConfigError
+
+TEST_SPEEDS_MPS = (0.01, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50)
+PROTOCOLS = ("sma", "dma", "test")
+PROFILES = ("quick", "paper")
+_PROTOCOL_SALT = {"sma": 11, "dma": 22, "test": 33}
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """Everything needed to re-run one episode exactly."""
+
+    name: str
+    split: str
+    motion: str  # "static" | "line" | "sine"
+    seed: int
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> EpisodePlan:
+        return EpisodePlan(d["name"], d["split"], d["motion"], int(d["seed"]), dict(d["params"]))
+
+
+@dataclass(frozen=True)
+class ProfileSizes:
+    sma_episodes: int
+    sma_duration_s: float
+    dma_train: int
+    dma_duration_s: float
+    dma_val_speeds: tuple[float, ...]
+    dma_val_duration_s: float
+    test_speeds: tuple[float, ...]
+    test_per_speed: int
+    test_length_m: float
+    test_max_duration_s: float  # lines are shortened to at most this long (quick only)
+
+
+SIZES = {
+    "paper": ProfileSizes(10, 30.0, 20, 30.0, TEST_SPEEDS_MPS, 15.0, TEST_SPEEDS_MPS, 10, 1.2,
+                          math.inf),
+    "quick": ProfileSizes(3, 6.0, 4, 8.0, (0.05, 0.25, 0.5), 4.0, (0.01, 0.1, 0.2, 0.35, 0.5),
+                          1, 1.2, 3.0),
+}
+
+EXPLORATION_M = 0.003  # = rho: the optimizer's search range
+
+
+def _rngs(protocol: str, seed: int, n: int) -> list[tuple[np.random.Generator, int]]:
+    ss = np.random.SeedSequence([seed, _PROTOCOL_SALT[protocol]])
+    kids = ss.spawn(n)
+    return [(np.random.default_rng(k), int(k.generate_state(1)[0])) for k in kids]
+
+
+def _exaggerated_force(rng: np.random.Generator) -> dict[str, float]:
+    """Training force reference: amplitude beyond what the DFC tracks, f_ref >= 2 N."""
+    mean = rng.uniform(8.0, 18.0)
+    amp = min(rng.uniform(4.0, 12.0), mean - 2.0)
+    return {"force_mean_n": mean, "force_amp_n": amp, "force_freq_hz": rng.uniform(0.2, 2.0),
+            "force_phase_rad": rng.uniform(0, 2 * math.pi), "exploration_m": EXPLORATION_M}
+
+
+def _test_force(rng: np.random.Generator) -> dict[str, float]:
+    return {"force_mean_n": rng.uniform(8.0, 16.0), "force_amp_n": rng.uniform(2.0, 6.0),
+            "force_freq_hz": rng.uniform(0.1, 0.5), "force_phase_rad": rng.uniform(0, 2 * math.pi),
+            "exploration_m": 0.0}
+
+
+def plan_sma(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
+    n = sizes.sma_episodes
+    plans = []
+    for i, (rng, s) in enumerate(_rngs("sma", seed, n)):
+        params = {"x_m": rng.uniform(0.40, 0.50), "y_m": rng.uniform(-0.3, 0.3),
+                  "duration_s": sizes.sma_duration_s, **_exaggerated_force(rng)}
+        split = "val" if i == n - 1 else "train"
+        plans.append(EpisodePlan(f"sma_{i:03d}", split, "static", s, params))
+    return plans
+
+
+def plan_dma(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
+    n_tr, val_speeds = sizes.dma_train, sizes.dma_val_speeds
+    rngs = _rngs("dma", seed, n_tr + len(val_speeds))
+    peaks = np.linspace(0.15, 0.6, n_tr)
+    plans = []
+    amplitude = 0.5
+    for i in range(n_tr + len(val_speeds)):
+        rng, s = rngs[i]
+        if i < n_tr:
+            v_peak, split, dur, name = peaks[i], "train", sizes.dma_duration_s, f"dma_{i:03d}"
+        else:
+            v_peak = val_speeds[i - n_tr]
+            split, dur, name = "val", sizes.dma_val_duration_s, f"dma_val_{i - n_tr:02d}"
+        params = {"amplitude_m": amplitude, "freq_hz": float(v_peak) / (2 * math.pi * amplitude),
+                  "peak_speed_mps": float(v_peak), "duration_s": dur, **_exaggerated_force(rng)}
+        plans.append(EpisodePlan(name, split, "sine", s, params))
+    return plans
+
+
+def plan_test(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
+    speeds = sizes.test_speeds
+    rngs = _rngs("test", seed, len(speeds) * sizes.test_per_speed)
+    plans = []
+    for i, v in enumerate(speeds):
+        length = min(sizes.test_length_m, v * sizes.test_max_duration_s)
+        for j in range(sizes.test_per_speed):
+            rng, s = rngs[i * sizes.test_per_speed + j]
+            params = {"speed_mps": v, "length_m": length, **_test_force(rng)}
+            plans.append(EpisodePlan(f"test_v{v:.2f}_{j:02d}", "test", "line", s, params))
+    return plans
+
+
+def plan_protocol(protocol: str, profile: str, seed: int = 0) -> list[EpisodePlan]:
+    if protocol not in PROTOCOLS:
+        raise ConfigError(f"unknown protocol {protocol!r}; valid protocols: {', '.join(PROTOCOLS)}")
+    if profile not in PROFILES:
+        raise ConfigError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
+    sizes = SIZES[profile]
+    return {"sma": plan_sma, "dma": plan_dma, "test": plan_test}[protocol](sizes, seed)

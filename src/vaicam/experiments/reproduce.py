@@ -1,0 +1,126 @@
+"""``vaicam reproduce``: the whole study in one command, resumable.
+
+Stages (each skipped when its outputs are complete and verified):
+
+    collect_sma, collect_dma, collect_test  -> DIR/data/{sma,dma,test}/
+    train_sma, train_dma                    -> DIR/models/{sma,dma}/
+    experiment_ma                           -> DIR/ma/
+    experiment_control                      -> DIR/control/  (per-episode cache)
+    report                                  -> DIR/report.md, DIR/results.json
+
+Wall time per stage is kept in ``DIR/timing.json``; a reused stage keeps the
+time it took when it ran. Every file is written atomically, so a killed run
+leaves only complete files and the rerun continues from there.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from vaicam.config import VaicamConfig, default_config, to_dict
+from vaicam.data.collect import collect, dataset_is_complete
+from vaicam.data.episodes import dataset_fingerprint
+from vaicam.io import atomic_write_json, ensure_writable_dir
+
+
+def _log(msg: str) -> None:
+    print(f"[vaicam reproduce] {msg}", flush=True)
+
+
+def _model_is_complete(model_dir: Path, data_dir: Path) -> bool:
+    """A checkpoint exists, loads, and was trained on exactly this dataset."""
+    from vaicam.ma.checkpoint import load_checkpoint
+
+    try:
+        model = load_checkpoint(model_dir)
+    except Exception:
+        return False
+    return model.metadata.get("dataset_fingerprint") == dataset_fingerprint(data_dir)
+
+
+class _Timer:
+    def __init__(self, path: Path):
+        self.path = path
+        self.times: dict[str, float] = json.loads(path.read_text()) if path.is_file() else {}
+
+    def run(self, name: str, done: bool, fn) -> Any:
+        if done:
+            _log(f"{name}: reusing finished outputs")
+            return None
+        _log(f"{name}: running")
+        t0 = time.perf_counter()
+        result = fn()
+        self.times[name] = round(time.perf_counter() - t0, 2)
+        atomic_write_json(self.path, self.times)
+        _log(f"{name}: done in {self.times[name]:.1f} s")
+        return result
+
+
+def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None = None,
+              fresh: bool = False, cfg: VaicamConfig | None = None, progress: bool = True,
+              executor=None) -> dict[str, Any]:
+    from vaicam.experiments.experiment_control import run_experiment_control
+    from vaicam.experiments.experiment_ma import run_experiment_ma
+    from vaicam.experiments.report import write_report
+    from vaicam.ma.pipeline import train_model
+
+    out = Path(out)
+    if fresh and out.exists():
+        shutil.rmtree(out)
+    out = ensure_writable_dir(out)
+    cfg = cfg or default_config()
+    timer = _Timer(out / "timing.json")
+    t_total = time.perf_counter()
+    data = {p: out / "data" / p for p in ("sma", "dma", "test")}
+    models = {p: out / "models" / p for p in ("sma", "dma")}
+    for p in ("sma", "dma", "test"):
+        timer.run(f"collect_{p}", dataset_is_complete(data[p], p, profile, seed),
+                  lambda p=p: collect(p, profile, data[p], seed=seed, workers=workers, cfg=cfg,
+                                      progress=progress, executor=executor))
+    for p in ("sma", "dma"):
+        timer.run(f"train_{p}", _model_is_complete(models[p], data[p]),
+                  lambda p=p: train_model(data[p], p, models[p], cfg=cfg, seed=seed,
+                                          progress=progress))
+    ma_json, ctrl_json = out / "ma" / "ma.json", out / "control" / "control.json"
+    timer.run("experiment_ma", False,
+              lambda: run_experiment_ma(models["sma"], models["dma"], data["test"], out / "ma"))
+    timer.run("experiment_control", False,
+              lambda: run_experiment_control(models["sma"], models["dma"], data["test"],
+                                             out / "control", cfg=cfg, workers=workers,
+                                             progress=progress, executor=executor))
+    ma = json.loads(ma_json.read_text())
+    control = json.loads(ctrl_json.read_text())
+    for sub in ("ma", "control"):  # figures next to report.md
+        for fig in (out / sub).glob("*.png"):
+            shutil.copyfile(fig, out / fig.name)
+    timing = dict(timer.times)
+    timing["total_this_run"] = round(time.perf_counter() - t_total, 2)
+    extra = [_datasets_section(data), _models_section(models)]
+    write_report(out, profile, ma, control, timing, to_dict(cfg), extra_sections=extra)
+    _log(f"report: {out / 'report.md'}")
+    return json.loads((out / "results.json").read_text())
+
+
+def _datasets_section(data: dict[str, Path]) -> str:
+    lines = ["## Datasets", "", "| dataset | episodes | rows (1 kHz steps) |", "|---|---|---|"]
+    for name, d in data.items():
+        fp = dataset_fingerprint(d)
+        lines.append(f"| {name} | {fp['n_episodes']} | {fp['total_rows']} |")
+    return "\n".join(lines) + "\n"
+
+
+def _models_section(models: dict[str, Path]) -> str:
+    from vaicam.ma.checkpoint import load_checkpoint
+
+    lines = ["## Models", "", "| model | train transitions | best epoch | val loss | train wall s |",
+             "|---|---|---|---|---|"]
+    for name, d in models.items():
+        md = load_checkpoint(d).metadata
+        h = md.get("history", md)
+        lines.append(f"| {name} | {h.get('n_train')} | {h.get('best_epoch')} | "
+                     f"{h.get('best_val_loss'):.4g} | {h.get('wall_time_s', 0):.1f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,56 @@
+"""``vaicam train``: dataset on disk -> transitions -> trained ensemble -> checkpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from vaicam.config import VaicamConfig, default_config
+from vaicam.data.episodes import dataset_fingerprint, load_dataset
+from vaicam.errors import DatasetError
+from vaicam.io import ensure_writable_dir
+from vaicam.ma.layouts import get_layout
+
+_COLUMNS = ("z_m", "zdot_mps", "v_tan_mps", "f_z_n", "z_cmd_m", "in_contact", "phase")
+
+
+def load_transitions(data_dir: str | Path, layout_name: str, split: str, stride: int,
+                     max_transitions: int | None, seed: int):
+    """Transitions of one split of a dataset (checksums verified)."""
+    from vaicam.ma.transitions import build_transitions
+
+    ds = load_dataset(data_dir, verify=True)
+    entries = ds.episodes(split)
+    if not entries:
+        raise DatasetError(f"dataset {data_dir} has no '{split}' episodes; "
+                           "collect it with vaicam collect --protocol sma|dma")
+    episodes = [ds.read(e, columns=list(_COLUMNS)) for e in entries]
+    return build_transitions(episodes, get_layout(layout_name), stride=stride,
+                             max_transitions=max_transitions, seed=seed)
+
+
+def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
+                cfg: VaicamConfig | None = None, seed: int = 0, progress: bool = True,
+                threads: int | None = None) -> dict[str, Any]:
+    """Train an ensemble on ``data_dir`` and write ``model.safetensors`` + ``model.json``.
+
+    Returns the training history.
+    """
+    from vaicam.ma.checkpoint import save_checkpoint
+    from vaicam.ma.train import plot_loss_curve, train_ensemble
+
+    cfg = cfg or default_config()
+    ec = cfg.ensemble
+    layout = get_layout(layout_name)
+    out = ensure_writable_dir(out_dir)
+    X, Y = load_transitions(data_dir, layout_name, "train", ec.stride, ec.max_train_transitions,
+                            seed)
+    # Validation: every transition (stride 1 would be ~10x more of the same; keep the stride).
+    Xv, Yv = load_transitions(data_dir, layout_name, "val", ec.stride, None, seed + 1)
+    model, history = train_ensemble(X, Y, Xv, Yv, layout, ec, seed=seed, progress=progress,
+                                    threads=threads)
+    fingerprint = dataset_fingerprint(data_dir)
+    save_checkpoint(model, out, layout, ec, history, fingerprint,
+                    extra={"data_dir": str(Path(data_dir).resolve()), "seed": seed})
+    plot_loss_curve(history, out / "loss_curve.png")
+    return history
