@@ -98,7 +98,7 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
         for fig in (out / sub).glob("*.png"):
             shutil.copyfile(fig, out / fig.name)
     timing = dict(timer.times)
-    timing["total_this_run"] = round(time.perf_counter() - t_total, 2)
+    _log(f"this run took {time.perf_counter() - t_total:.1f} s")
     extra = [_datasets_section(data), _models_section(models)]
     write_report(out, profile, ma, control, timing, to_dict(cfg), extra_sections=extra)
     _log(f"report: {out / 'report.md'}")

@@ -37,15 +37,14 @@ import numpy as np
 from vaicam.ma.layouts import ForcePredictor, StateLayout
 
 
-class _Views(NamedTuple):
-    """Buffer views for one candidate count K (built once per K, then reused)."""
+class _Buffers(NamedTuple):
+    """Contiguous work buffers for one candidate count K (allocated once per K)."""
 
-    z64: np.ndarray        # (K,) float64 normalised candidates
-    zn_flat: np.ndarray    # (K,) compute-dtype copy of z64
-    zn: np.ndarray         # (1, K, 1) view of zn_flat, for broadcasting
-    h1: np.ndarray         # (M, K, H1) layer-1 activations (without the ones column)
-    layers: tuple[tuple[np.ndarray, np.ndarray, np.ndarray], ...]  # (h_in+1, W_aug, h_out)
-    h_last: np.ndarray     # (M, K, H_last + 1) last hidden activations incl. ones
+    zaug: np.ndarray       # (K, 2): [z_n,k, 1], compute dtype
+    z64: np.ndarray        # (K,) float64 scratch for the candidate normalisation
+    hs: tuple[np.ndarray, ...]           # per hidden layer (M, K, H_l + 1), last column == 1
+    outs: tuple[np.ndarray, ...]         # GEMM targets hs[l+1][:, :, :-1] (views)
+    zeros: tuple[np.ndarray, ...]        # (M, K, H_l + 1) zeros, ReLU operand
     y: np.ndarray          # (M, K, 1) per-member delta f_z [N]
     y2: np.ndarray         # (M, K) view of y
     mean: np.ndarray       # (K,) float64
@@ -54,6 +53,19 @@ class _Views(NamedTuple):
 
 class FastEnsemblePredictor:
     """:class:`~vaicam.ma.layouts.ForcePredictor` backed by a trained ensemble (numpy only).
+
+    Per call with K candidates (M members, H units per hidden layer), in order:
+
+    1. ``s_n = (s - mu_s) / sigma_s`` and ``c[m] = [s_n, 1] @ [W1s[m]; b1[m]]``
+       (one ``(n_state+1) x H`` mat-vec per member: the state's share of layer 1);
+    2. ``h1[m] = relu([z_n, 1] @ [w1a[m]; c[m]])`` (a ``K x 2 x H`` GEMM = the outer
+       product ``z_n w1a[m]^T`` plus ``c[m]`` broadcast, in one BLAS call);
+    3. ``h_l[m] = relu([h_{l-1}[m], 1] @ [W_l[m]; b_l[m]])``, ``l = 2..L-1``;
+    4. ``delta_f[m] = [h_{L-1}[m], 1] @ [W_L[m, :, f]; b_L[m, f]] * sigma_f + mu_f``;
+    5. ``out_mean = f_z + mean_m delta_f[m]``, ``out_spread = std_m delta_f[m]`` (float64).
+
+    The buffers for a K are allocated on the first call with that K (or by
+    :meth:`prepare`); later calls with that K allocate no array memory.
 
     Args:
         model: an :class:`~vaicam.ma.ensemble.EnsembleModel` (or a
@@ -73,7 +85,7 @@ class FastEnsemblePredictor:
             raise ValueError(f"max_candidates must be >= 1, got {max_candidates}")
         self.layout: StateLayout = layout
         self.max_candidates = int(max_candidates)
-        self.dtype = np.dtype(dtype)
+        self.dtype = dt = np.dtype(dtype)
         ns, fi = layout.n_state, layout.force_index
         if module.n_in != ns + 1 or module.n_out != ns:
             raise ValueError(f"layout {layout.name!r} needs an ensemble {ns + 1} -> {ns}")
@@ -83,100 +95,114 @@ class FastEnsemblePredictor:
         def f64(t: Any) -> np.ndarray:
             return t.detach().cpu().numpy().astype(np.float64)
 
-        Ws = [f64(w) for w in module.weights]        # (M, n_{l-1}, n_l)
+        Ws = [f64(w) for w in module.weights]          # (M, n_{l-1}, n_l)
         bs = [f64(b)[:, 0, :] for b in module.biases]  # (M, n_l)
         x_mean, x_std = f64(module.x_mean), f64(module.x_std)
         y_mean, y_std = f64(module.y_mean), f64(module.y_std)
         self.members = M = module.members
-        dt = self.dtype
+        self.hidden = tuple(module.hidden)
+        self._force_index = fi
+        self._inv_m = 1.0 / M
+
+        def ones_col(a: np.ndarray, one: float) -> np.ndarray:
+            """Append a last column: 0 for weight rows, ``one`` for the bias row."""
+            pad = np.zeros((*a.shape[:-1], 1))
+            pad[..., -1, 0] = one
+            return np.concatenate([a, pad], axis=-1)
 
         # Input normalisation, done in float64 on the (tiny) state and candidate vectors.
         self._mu_s, self._inv_sd_s = x_mean[:ns].copy(), 1.0 / x_std[:ns]
         self._mu_a, self._inv_sd_a = float(x_mean[ns]), float(1.0 / x_std[ns])
-        # Layer 1 split into the state block (shared by candidates) and the action row.
-        self._W1s = np.ascontiguousarray(Ws[0][:, :ns, :], dtype=dt)          # (M, ns, H1)
-        self._w1a = np.ascontiguousarray(Ws[0][:, ns, :][:, None, :], dtype=dt)  # (M, 1, H1)
-        self._b1 = np.ascontiguousarray(bs[0][:, None, :], dtype=dt)          # (M, 1, H1)
-        self._c = np.empty((M, 1, Ws[0].shape[2]), dtype=dt)                  # c[m]
-        self._c2 = self._c[:, 0, :]                                           # (M, H1) view
         self._s64 = np.empty(ns, dtype=np.float64)
-        self._sn = np.empty(ns, dtype=dt)
+        self._sn_aug = np.ones(ns + 1, dtype=dt)                            # [s_n, 1]
+        self._sn = self._sn_aug[:ns]
+        # Layer 1, state block with the bias row: (M, ns+1, H1+1); its ones column
+        # gives c[m, H1] = 1, which then becomes the ones column of h1.
+        W1s = np.concatenate([Ws[0][:, :ns, :], bs[0][:, None, :]], axis=1)
+        self._W1s_aug = np.ascontiguousarray(ones_col(W1s, 1.0), dtype=dt)
+        # L1[m] = [w1a[m]; c[m]] (M, 2, H1+1): row 0 = action row of W1 (0 in the
+        # ones column), row 1 = c[m], rewritten by every call.
+        self._L1 = np.zeros((M, 2, self.hidden[0] + 1), dtype=dt)
+        self._L1[:, 0, :-1] = Ws[0][:, ns, :]
+        self._c = self._L1[:, 1, :]
         # Hidden layers 2..L-1 with the bias appended as a last weight row.
-        self._W_aug = [np.ascontiguousarray(np.concatenate([W, b[:, None, :]], axis=1), dtype=dt)
-                       for W, b in zip(Ws[1:-1], bs[1:-1], strict=True)]
+        self._W_aug = tuple(
+            np.ascontiguousarray(np.concatenate([W, b[:, None, :]], axis=1), dtype=dt)
+            for W, b in zip(Ws[1:-1], bs[1:-1], strict=True))
         # Output layer: f_z column only, de-normalisation folded in -> delta f_z in N.
         sd_f, mu_f = y_std[fi], y_mean[fi]
-        w_out = np.concatenate([Ws[-1][:, :, fi] * sd_f, (bs[-1][:, fi] * sd_f + mu_f)[:, None]],
-                               axis=1)                                        # (M, H_last+1)
-        self._w_out = np.ascontiguousarray(w_out[:, :, None], dtype=dt)       # (M, H_last+1, 1)
-        # Activation buffers (M, K_max, H_l + 1); the trailing column is the constant 1.
-        Kmax = self.max_candidates
-        self._h = [np.empty((M, Kmax, h + 1), dtype=dt) for h in module.hidden]
-        for h in self._h:
-            h[:, :, -1] = 1.0
-        self._z64 = np.empty(Kmax, dtype=np.float64)
-        self._zn = np.empty(Kmax, dtype=dt)
-        self._y = np.empty((M, Kmax, 1), dtype=dt)
-        self._mean = np.empty(Kmax, dtype=np.float64)
-        self._dev = np.empty((M, Kmax), dtype=np.float64)
-        self._views: dict[int, _Views] = {}
+        w_out = np.concatenate([Ws[-1][:, :, fi] * sd_f,
+                                (bs[-1][:, fi] * sd_f + mu_f)[:, None]], axis=1)
+        self._w_out = np.ascontiguousarray(w_out[:, :, None], dtype=dt)     # (M, H_last+1, 1)
+        self._buffers: dict[int, _Buffers] = {}
 
-    def _views_for(self, K: int) -> _Views:
-        """Build (once) the buffer views for K candidates."""
+    def prepare(self, *Ks: int) -> None:
+        """Allocate the work buffers for these candidate counts now (not on first use)."""
+        for K in Ks:
+            self._buffers_for(int(K))
+
+    def _buffers_for(self, K: int) -> _Buffers:
         if not 1 <= K <= self.max_candidates:
             raise ValueError(f"got {K} candidates; this predictor was built for "
                              f"1..{self.max_candidates} (raise max_candidates)")
-        hs = [h[:, :K, :] for h in self._h]
-        layers = tuple((hs[i], self._W_aug[i], hs[i + 1][:, :, :-1]) for i in range(len(hs) - 1))
-        v = _Views(z64=self._z64[:K], zn_flat=self._zn[:K], zn=self._zn[:K].reshape(1, K, 1), h1=hs[0][:, :, :-1],
-                   layers=layers, h_last=hs[-1], y=self._y[:, :K, :], y2=self._y[:, :K, 0],
-                   mean=self._mean[:K], dev=self._dev[:, :K])
-        self._views[K] = v
-        return v
+        buf = self._buffers.get(K)
+        if buf is not None:
+            return buf
+        M, dt = self.members, self.dtype
+        zaug = np.ones((K, 2), dtype=dt)
+        hs = tuple(np.ones((M, K, h + 1), dtype=dt) for h in self.hidden)
+        buf = _Buffers(zaug=zaug, z64=np.empty(K), hs=hs,
+                       outs=tuple(h[:, :, :-1] for h in hs[1:]),
+                       zeros=tuple(np.zeros_like(h) for h in hs),
+                       y=np.empty((M, K, 1), dtype=dt), y2=None, mean=np.empty(K),
+                       dev=np.empty((M, K)))
+        buf = buf._replace(y2=buf.y[:, :, 0])
+        self._buffers[K] = buf
+        return buf
 
     def predict_force(self, state: np.ndarray, z_cmd: np.ndarray,
                       out_mean: np.ndarray, out_spread: np.ndarray) -> None:
         """``out_mean[:K] = f_z + mean_m delta_f_m``, ``out_spread[:K] = std_m delta_f_m`` [N].
 
         See :meth:`vaicam.ma.layouts.ForcePredictor.predict_force`. Hot path: every
-        operation writes into a preallocated buffer (``out=``).
+        operation writes into a preallocated buffer (``out=``); the number of numpy
+        calls is kept small on purpose (each costs ~1 us, as much as the GEMMs at K=5).
         """
         K = z_cmd.shape[0]
-        v = self._views.get(K)
-        if v is None:
-            v = self._views_for(K)
-        # Normalised state s_n (float64 -> compute dtype) and c[m] = s_n W1s[m] + b1[m].
+        b = self._buffers.get(K)
+        if b is None:
+            b = self._buffers_for(K)
+        # 1. s_n (float64, then cast by the ufunc) and c[m] = [s_n, 1] @ [W1s; b1].
         np.subtract(state, self._mu_s, out=self._s64)
-        np.multiply(self._s64, self._inv_sd_s, out=self._s64)
-        np.copyto(self._sn, self._s64)
-        np.matmul(self._sn, self._W1s, out=self._c2)
-        np.add(self._c, self._b1, out=self._c)
-        # Normalised candidates z_n,k.
-        np.subtract(z_cmd, self._mu_a, out=v.z64)
-        np.multiply(v.z64, self._inv_sd_a, out=v.z64)
-        np.copyto(v.zn_flat, v.z64)
-        # Layer 1: h1 = relu(c[m] + z_n,k * w1a[m])   (outer product, no GEMM needed).
-        np.multiply(v.zn, self._w1a, out=v.h1)
-        np.add(v.h1, self._c, out=v.h1)
-        np.maximum(v.h1, 0.0, out=v.h1)
-        # Layers 2..L-1: one batched GEMM each (bias via the ones column) + in-place ReLU.
-        for h_in, W, h_out in v.layers:
-            np.matmul(h_in, W, out=h_out)
-            np.maximum(h_out, 0.0, out=h_out)
-        # Output: per-member delta f_z [N] (de-normalisation folded into the weights).
-        np.matmul(v.h_last, self._w_out, out=v.y)
-        # Mean and population std over members, in float64.
-        np.add.reduce(v.y2, axis=0, out=v.mean)
-        np.multiply(v.mean, 1.0 / self.members, out=v.mean)
-        np.subtract(v.y2, v.mean, out=v.dev)
-        np.multiply(v.dev, v.dev, out=v.dev)
+        np.multiply(self._s64, self._inv_sd_s, out=self._sn)
+        np.matmul(self._sn_aug, self._W1s_aug, out=self._c)
+        # 2. Layer 1 for all candidates: h1 = relu([z_n, 1] @ [w1a; c]).
+        np.subtract(z_cmd, self._mu_a, out=b.z64)
+        np.multiply(b.z64, self._inv_sd_a, out=b.zaug[:, 0])
+        h = b.hs[0]
+        np.matmul(b.zaug, self._L1, out=h)
+        # ReLU against a zeros array of the same shape: ~2x faster than a scalar 0.
+        np.maximum(h, b.zeros[0], out=h)
+        # 3. Layers 2..L-1: one batched GEMM each (bias via the ones column) + ReLU.
+        for W, out, h_next, zeros in zip(self._W_aug, b.outs, b.hs[1:], b.zeros[1:],
+                                         strict=True):
+            np.matmul(h, W, out=out)
+            np.maximum(h_next, zeros, out=h_next)
+            h = h_next
+        # 4. Per-member delta f_z [N] (de-normalisation folded into the weights).
+        np.matmul(h, self._w_out, out=b.y)
+        # 5. Mean and population std over members, in float64.
+        np.add.reduce(b.y2, axis=0, out=b.mean)
+        np.multiply(b.mean, self._inv_m, out=b.mean)
+        np.subtract(b.y2, b.mean, out=b.dev)
+        np.multiply(b.dev, b.dev, out=b.dev)
         # (Slicing the caller's arrays is skipped when they are exactly K long.)
         om = out_mean if out_mean.shape[0] == K else out_mean[:K]
         osp = out_spread if out_spread.shape[0] == K else out_spread[:K]
-        np.add.reduce(v.dev, axis=0, out=osp)
-        np.multiply(osp, 1.0 / self.members, out=osp)
+        np.add.reduce(b.dev, axis=0, out=osp)
+        np.multiply(osp, self._inv_m, out=osp)
         np.sqrt(osp, out=osp)
-        np.add(v.mean, float(state[self.layout.force_index]), out=om)
+        np.add(b.mean, state[self._force_index], out=om)
 
 
 def time_predict(pred: ForcePredictor, K: int, n: int = 2000, seed: int = 0) -> float:
