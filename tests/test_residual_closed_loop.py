@@ -26,7 +26,10 @@ class _StepForce:
         return 15.0 if tau < 0.5 else 10.0
 
 
-def _fall_time(res, frac=1 - math.exp(-1)):
+_ONE_TAU = 1 - math.exp(-1)
+
+
+def _fall_time(res, frac=_ONE_TAU):
     c = res.columns
     seg = c["phase"] == 2
     t = c["t_s"][seg] - c["t_s"][seg][0]

@@ -72,6 +72,8 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
     if fresh and out.exists():
         shutil.rmtree(out)
     out = ensure_writable_dir(out)
+    for stale in out.rglob(".*.tmp"):  # temporary files of a killed run (never read)
+        stale.unlink(missing_ok=True)
     cfg = cfg or default_config()
     timer = _Timer(out / "timing.json")
     t_total = time.perf_counter()
@@ -86,12 +88,14 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
                   lambda p=p: train_model(data[p], p, models[p], cfg=cfg, seed=seed,
                                           progress=progress))
     ma_json, ctrl_json = out / "ma" / "ma.json", out / "control" / "control.json"
-    timer.run("experiment_ma", False,
-              lambda: run_experiment_ma(models["sma"], models["dma"], data["test"], out / "ma"))
-    timer.run("experiment_control", False,
-              lambda: run_experiment_control(models["sma"], models["dma"], data["test"],
-                                             out / "control", cfg=cfg, workers=workers,
-                                             progress=progress, executor=executor))
+    key = _inputs_key(models, data["test"], cfg)
+    timer.run("experiment_ma", _stage_done(out / "ma", ma_json, key),
+              lambda: _mark(out / "ma", key, run_experiment_ma(
+                  models["sma"], models["dma"], data["test"], out / "ma")))
+    timer.run("experiment_control", _stage_done(out / "control", ctrl_json, key),
+              lambda: _mark(out / "control", key, run_experiment_control(
+                  models["sma"], models["dma"], data["test"], out / "control", cfg=cfg,
+                  workers=workers, progress=progress, executor=executor)))
     ma = json.loads(ma_json.read_text())
     control = json.loads(ctrl_json.read_text())
     for sub in ("ma", "control"):  # figures next to report.md
@@ -103,6 +107,26 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
     write_report(out, profile, ma, control, timing, to_dict(cfg), extra_sections=extra)
     _log(f"report: {out / 'report.md'}")
     return json.loads((out / "results.json").read_text())
+
+
+def _inputs_key(models: dict[str, Path], test_dir: Path, cfg: VaicamConfig) -> dict[str, Any]:
+    """What an experiment's result depends on: both models, the test set, the config."""
+    from vaicam.io import sha256_file
+
+    return {"sma": sha256_file(models["sma"] / "model.safetensors"),
+            "dma": sha256_file(models["dma"] / "model.safetensors"),
+            "test": dataset_fingerprint(test_dir)["manifest_sha256"],
+            "config": to_dict(cfg)}
+
+
+def _stage_done(stage_dir: Path, output: Path, key: dict[str, Any]) -> bool:
+    marker = stage_dir / "stage.json"
+    return output.is_file() and marker.is_file() and json.loads(marker.read_text()) == key
+
+
+def _mark(stage_dir: Path, key: dict[str, Any], result: Any) -> Any:
+    atomic_write_json(stage_dir / "stage.json", key)
+    return result
 
 
 def _datasets_section(data: dict[str, Path]) -> str:

@@ -1,0 +1,80 @@
+"""The quick profile end to end, and resuming after SIGKILL gives the same results."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+def _reproduce(out: Path, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "vaicam.cli", "reproduce", "--profile", "quick",
+                           "--out", str(out), "--no-progress"], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _without_timing(results: dict) -> dict:
+    return {k: v for k, v in results.items() if k != "timing_s"}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    t0 = time.perf_counter()
+    proc = _reproduce(out)
+    assert proc.returncode == 0, proc.stderr
+    return out, time.perf_counter() - t0
+
+
+def test_quick_profile_writes_everything(quick_run):
+    out, wall = quick_run
+    for name in ("report.md", "results.json", "timing.json", "ma/table_ma.csv", "ma/table_ma.md",
+                 "ma/fig_ma_rmse_vs_speed.png", "ma/ma.json", "control/table_control.csv",
+                 "control/table_control.md", "control/fig_control_rmse_vs_speed.png",
+                 "control/fig_force_tracking_0.20.png", "control/control.json",
+                 "models/sma/model.safetensors", "models/dma/model.json",
+                 "data/test/manifest.json"):
+        assert (out / name).is_file(), name
+    res = json.loads((out / "results.json").read_text())
+    assert set(res) == {"profile", "ma", "control", "timing_s"}
+    assert set(res["ma"]) >= {"speeds_mps", "rmse_sma_n", "rmse_dma_n", "std_sma_n",
+                              "std_dma_n", "eta"}
+    assert set(res["control"]["rmse_n"]) == {"dfc", "oracle", "vaicam"}
+    assert wall < 300
+
+
+def test_rerun_reuses_every_stage(quick_run):
+    out, _ = quick_run
+    before = json.loads((out / "results.json").read_text())
+    t0 = time.perf_counter()
+    proc = _reproduce(out)
+    assert proc.returncode == 0
+    assert proc.stdout.count("reusing finished outputs") >= 5
+    assert time.perf_counter() - t0 < 60
+    assert _without_timing(json.loads((out / "results.json").read_text())) == _without_timing(
+        before)
+
+
+def test_killed_run_resumes_to_the_same_results(quick_run, tmp_path):
+    ref_out, _ = quick_run
+    reference = json.loads((ref_out / "results.json").read_text())
+    out = tmp_path / "killed"
+    for delay in (6.0, 14.0):  # during collection, then during training / experiments
+        proc = subprocess.Popen([sys.executable, "-m", "vaicam.cli", "reproduce", "--profile",
+                                 "quick", "--out", str(out), "--no-progress"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                start_new_session=True)
+        time.sleep(delay)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    done = _reproduce(out)
+    assert done.returncode == 0, done.stderr
+    assert not list(out.rglob(".*.tmp"))  # leftovers of the killed runs are cleaned up
+    resumed = json.loads((out / "results.json").read_text())
+    assert _without_timing(resumed) == _without_timing(reference)
