@@ -150,6 +150,18 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from vaicam.experiments.bench import format_report, run_bench
+    from vaicam.io import atomic_write_json
+
+    report = run_bench(args.model)
+    print(format_report(report))
+    if args.out:
+        atomic_write_json(args.out, report)
+        print(f"-> {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="vaicam", description=(
         "Learned force control on a simulated Franka Panda: DFC, ORACLE and VAICAM "
@@ -201,6 +213,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", type=Path, help="JSON config applied to every stage")
     _workers_flag(r)
     r.set_defaults(func=cmd_reproduce)
+
+    b = sub.add_parser("bench", help="time physics, DFC loop and the VAICAM control step")
+    b.add_argument("--out", type=Path, help="write the report as JSON")
+    b.add_argument("--model", type=Path, help="DMA model folder (default: train a small one)")
+    b.set_defaults(func=cmd_bench)
 
     for register in _EXTRA_COMMANDS:
         register(sub)
