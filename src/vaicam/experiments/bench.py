@@ -120,6 +120,19 @@ def bench_training(cfg: VaicamConfig, n: int = 20_000, epochs: int = 2) -> float
     return n * epochs / (time.perf_counter() - t0)
 
 
+def _onnx_latency(model_dir: Path, tmp: Path) -> float | None:
+    """onnxruntime single-thread latency of one 61-candidate batch (None without the extra)."""
+    try:
+        from vaicam.ecosystem.onnx_export import export_onnx, onnx_latency_us
+    except ImportError:
+        return None
+    try:
+        export_onnx(model_dir, tmp / "model.onnx")
+    except Exception:  # the 'onnx' extra is optional
+        return None
+    return onnx_latency_us(tmp / "model.onnx", K=61, n=1000)
+
+
 def run_bench(model_dir: str | Path | None = None, cfg: VaicamConfig | None = None,
               speed_mps: float = 0.3, length_m: float = 0.6) -> dict[str, Any]:
     """Run every measurement (one process, one thread) and return the report."""
@@ -136,8 +149,13 @@ def run_bench(model_dir: str | Path | None = None, cfg: VaicamConfig | None = No
     report["mj_step_us"] = bench_mj_step(cfg)
     report.update(bench_dfc(cfg))
     with tempfile.TemporaryDirectory() as tmp:
-        model = (load_checkpoint(model_dir, expected_layout="dma") if model_dir
-                 else _default_model(cfg, Path(tmp)))
+        if model_dir is None:
+            model = _default_model(cfg, Path(tmp))
+            model_path = Path(tmp) / "model"
+        else:
+            model = load_checkpoint(model_dir, expected_layout="dma")
+            model_path = Path(model_dir)
+        report["onnx_predict_us_k61"] = _onnx_latency(model_path, Path(tmp))
     report["model"] = str(model_dir) if model_dir else "DMA trained 10 epochs on quick data"
     ep_cfg = override(cfg, "episode", controller="vaicam", speed_mps=speed_mps,
                       length_m=length_m, force_mean_n=12.0, force_amp_n=4.0, force_freq_hz=0.3)
@@ -172,8 +190,10 @@ def format_report(r: dict[str, Any]) -> str:
             ("dense-grid step p50 / p99", f"{r['dense_step_us_p50']:.1f} / "
              f"{r['dense_step_us_p99']:.1f} us"),
             ("argmin agreement (within one dense cell)", f"{r['argmin_agreement']:.4f}"),
-            ("ensemble predict, K = 61 / 15 / 7",
+            ("ensemble predict (numpy), K = 61 / 15 / 7",
              " / ".join(f"{v:.1f}" for v in r["predict_us"].values()) + " us"),
+            ("ensemble predict (onnxruntime), K = 61",
+             f"{r['onnx_predict_us_k61']:.1f} us" if r.get("onnx_predict_us_k61") else "n/a"),
             ("training throughput", f"{r['train_transitions_per_s']:.0f} transitions/s"),
             ("dense / VAICAM p50", f"{r['ratio_dense_over_vaicam_p50']:.2f}x"),
             ("DFC step / mj_step", f"{r['ratio_dfc_over_mj_step']:.2f}x")]

@@ -61,11 +61,27 @@ def _control_task(task: tuple) -> dict[str, Any]:
            "fallback_fraction": float(c["fallback"][seg].mean()) if seg.any() else 0.0}
     atomic_write_json(cache, out)
     if want_trace:
-        t = c["t_s"][seg]
-        idx = slice(None, None, TRACE_DECIMATE)
-        out["trace"] = {"t_s": (t - t[0])[idx].tolist(), "f_ref_n": c["f_ref_n"][seg][idx].tolist(),
-                        "f_z_n": c["f_z_n"][seg][idx].tolist(),
-                        "residual_m": c["residual_m"][seg][idx].tolist()}
+        out["trace"] = _trace_of(c)
+    return out
+
+
+def _trace_of(c: dict[str, np.ndarray]) -> dict[str, list[float]]:
+    seg = c["phase"] == 2
+    t = c["t_s"][seg]
+    idx = slice(None, None, TRACE_DECIMATE)
+    return {"t_s": (t - t[0])[idx].tolist(), "f_ref_n": c["f_ref_n"][seg][idx].tolist(),
+            "f_z_n": c["f_z_n"][seg][idx].tolist(),
+            "residual_m": c["residual_m"][seg][idx].tolist()}
+
+
+def _dfc_from_dataset(ds, trace_plan: str | None) -> list[dict[str, Any]]:
+    """DFC results of Experiment II read from the (checksum-verified) test dataset."""
+    out = []
+    for entry in ds.episodes("test"):
+        r = {"metrics": entry["metrics"], "fallback_fraction": 0.0}
+        if entry["params"]["name"] == trace_plan:
+            r["trace"] = _trace_of(ds.read(entry))
+        out.append(r)
     return out
 
 
@@ -87,8 +103,15 @@ def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: s
     plans = [EpisodePlan.from_dict(e["params"]) for e in ds.episodes("test")]
     trace_plan = next((p.name for p in plans
                        if abs(p.params["speed_mps"] - TRACE_SPEED_MPS) < 1e-9), None)
+    # The test set *is* the DFC executing every test trajectory: when the config
+    # is the one the dataset was collected with, reuse those runs instead of
+    # simulating them again (same references, seeds and code path).
+    reuse_dfc = "dfc" in controllers and ds.manifest["config"] == cfg_d
+    dfc_results = _dfc_from_dataset(ds, trace_plan) if reuse_dfc else None
     tasks, index = [], []
     for ctrl in controllers:
+        if ctrl == "dfc" and reuse_dfc:
+            continue
         mdir, msha = models[ctrl]
         for p in plans:
             cache = out / "episodes" / ctrl / f"{p.name}.json"
@@ -96,6 +119,9 @@ def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: s
             index.append((ctrl, p))
     results = run_tasks(_control_task, tasks, workers=workers, desc="experiment II",
                         progress=progress, executor=executor)
+    if dfc_results is not None:
+        index = [("dfc", p) for p in plans] + index
+        results = dfc_results + results
     per: dict[str, dict[float, list[float]]] = {c: defaultdict(list) for c in controllers}
     fallback: dict[str, list[float]] = {c: [] for c in controllers}
     violations: dict[str, int] = {c: 0 for c in controllers}
