@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from vaicam.config import EnsembleConfig
-from vaicam.errors import DatasetError
+from vaicam.errors import DatasetError, VaicamError
 from vaicam.ma.layouts import DMA, SMA
 from vaicam.ma.train import plot_loss_curve, train_ensemble
 from vaicam.ma.transitions import build_transitions, transitions_fingerprint
@@ -130,7 +130,8 @@ SMALL = dataclasses.replace(EnsembleConfig(), hidden=(64, 64), epochs=25, batch_
 def trained():
     Xt, Yt = spring_damper(6000, seed=0)
     Xv, Yv = spring_damper(1500, seed=1)
-    model, hist = train_ensemble(Xt, Yt, Xv, Yv, SMA, SMALL, seed=0, progress=False)
+    # threads=1: on a shared 2-core machine two torch threads can run ~8x slower.
+    model, hist = train_ensemble(Xt, Yt, Xv, Yv, SMA, SMALL, seed=0, progress=False, threads=1)
     return model, hist, (Xv, Yv)
 
 
@@ -194,9 +195,9 @@ def test_force_noise_is_applied_in_training_only():
     Xt, Yt = spring_damper(600, seed=2, noise_n=0.0)
     cfg = dataclasses.replace(SMALL, hidden=(32,), epochs=1, lr=1e-12)
     _, hq = train_ensemble(Xt, Yt, Xt, Yt, SMA, dataclasses.replace(cfg, force_noise_std_n=0.0),
-                           seed=0, progress=False)
+                           seed=0, progress=False, threads=1)
     _, hl = train_ensemble(Xt, Yt, Xt, Yt, SMA, dataclasses.replace(cfg, force_noise_std_n=10.0),
-                           seed=0, progress=False)
+                           seed=0, progress=False, threads=1)
     assert hq["train_loss"][0] == pytest.approx(hq["val_loss"][0], rel=1e-5)
     assert hl["val_loss"][0] == pytest.approx(hq["val_loss"][0], rel=1e-5)
     assert abs(hl["train_loss"][0] / hl["val_loss"][0] - 1) > 1e-3   # quiet: < 1e-5
@@ -218,3 +219,21 @@ def test_plot_loss_curve_writes_a_png(trained, tmp_path):
     plot_loss_curve(hist, path)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert [p.name for p in path.parent.iterdir()] == ["loss.png"]   # no temp file left
+
+
+def test_diverged_training_is_an_error():
+    Xt, Yt = spring_damper(300, seed=0)
+    cfg = dataclasses.replace(SMALL, hidden=(16, 16), epochs=2, lr=1e12)
+    with pytest.raises(VaicamError, match="diverged"):
+        train_ensemble(Xt, Yt, Xt, Yt, SMA, cfg, seed=0, progress=False, threads=1)
+
+
+def test_bfloat16_forward_is_opt_in():
+    Xt, Yt = spring_damper(600, seed=0)
+    cfg = dataclasses.replace(SMALL, hidden=(16, 16), epochs=2)
+    model, hist = train_ensemble(Xt, Yt, Xt, Yt, SMA, cfg, seed=0, progress=False, threads=1,
+                                 precision="bfloat16")
+    assert hist["precision"] == "bfloat16" and np.isfinite(hist["best_val_loss"])
+    assert next(model.module.parameters()).dtype == torch.float32
+    with pytest.raises(ValueError, match="precision"):
+        train_ensemble(Xt, Yt, Xt, Yt, SMA, cfg, seed=0, progress=False, precision="fp8")

@@ -83,7 +83,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def _workers_flag(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes (default: all cores)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local worker processes (default) or Ray (pip install 'vaicam[ray]')")
+    p.add_argument("--ray-address", default=None,
+                   help="join an existing Ray cluster (default: start a local one)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _executor(args: argparse.Namespace):
+    """The episode executor chosen on the command line (None = local processes)."""
+    if args.executor == "local" and args.ray_address is None:
+        return None
+    from vaicam.experiments.runner import get_executor
+
+    return get_executor(args.executor, _positive_workers(args), args.ray_address)
 
 
 def _positive_workers(args: argparse.Namespace) -> int | None:
@@ -97,7 +110,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
     cfg = resolve_config(args)
     m = collect(args.protocol, args.profile, args.out, seed=args.seed_dataset,
-                workers=_positive_workers(args), cfg=cfg, progress=not args.no_progress)
+                workers=_positive_workers(args), cfg=cfg, progress=not args.no_progress,
+                executor=_executor(args))
     print(f"collected {m['n_episodes']} episodes ({m['total_rows']} rows) -> {args.out}")
     return 0
 
@@ -134,7 +148,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
         control = run_experiment_control(args.sma, args.dma, args.test, args.out,
                                          workers=_positive_workers(args),
-                                         progress=not args.no_progress)
+                                         progress=not args.no_progress,
+                                         executor=_executor(args))
         print(control_table_markdown(control))
     print(f"-> {args.out}")
     return 0
@@ -145,7 +160,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     cfg = resolve_config(args)
     reproduce(args.profile, args.out, seed=args.seed_dataset, workers=_positive_workers(args),
-              fresh=args.fresh, cfg=cfg, progress=not args.no_progress)
+              fresh=args.fresh, cfg=cfg, progress=not args.no_progress, executor=_executor(args))
     print(f"report: {Path(args.out) / 'report.md'}")
     return 0
 

@@ -87,6 +87,41 @@ class DFCConfig:
 
 
 @dataclass(frozen=True)
+class SupervisorConfig:
+    """Safety supervisor: sensor sanity and model trust (``vaicam.control.supervisor``).
+
+    The defaults were chosen from values measured on nominal episodes; the
+    measurements are listed in the module docstring of ``vaicam.control.supervisor``.
+    """
+
+    enabled: bool = _f(True, doc="false: only non-finite readings are rejected (legacy)")
+    force_jump_max_n: float = _f(20.0, lo=0.0, hi=1000.0, lo_open=True,
+                                 doc="largest physically possible change of the normal-force "
+                                     "reading per control step (also bounds a model's "
+                                     "one-step prediction)")
+    stale_steps: int = _f(10, lo=2, hi=100_000,
+                          doc="this many identical consecutive force readings = frozen sensor")
+    sensor_timeout_s: float = _f(0.2, lo=0.0, hi=10.0, lo_open=True,
+                                 doc="a sensor fault lasting longer stops the episode (retract)")
+    spread_max_n: float = _f(1.5, lo=0.0, hi=1000.0, lo_open=True,
+                             doc="ensemble spread above which the residual falls back to 0")
+    zscore_max: float = _f(6.0, lo=0.0, hi=1e6, lo_open=True,
+                           doc="largest |z-score| of a model input (training statistics) "
+                               "above which the residual falls back to 0")
+    zscore_max_v: float = _f(3.5, lo=0.0, hi=1e6, lo_open=True,
+                             doc="the same for the tangential speed (its training "
+                                 "distribution is bounded: 0.6 m/s is z ~ 2.3)")
+    ood_confirm_s: float = _f(0.01, lo=0.0, hi=10.0,
+                              doc="a z-score must exceed its limit this long to count")
+    contact_drop_m: float = _f(0.0005, lo=0.0, hi=0.1,
+                               doc="tip this far below its last in-contact height without "
+                                   "force = the surface is gone: re-approach (0 = off)")
+    trust_hold_s: float = _f(0.1, lo=0.0, hi=10.0,
+                             doc="the model is trusted again only after this long without "
+                                 "a trust violation (hysteresis)")
+
+
+@dataclass(frozen=True)
 class SafetyConfig:
     """Limits every command passes through (libfranka-style)."""
 
@@ -98,6 +133,7 @@ class SafetyConfig:
     retract_m: float = _f(0.02, lo=0.0, hi=0.2, doc="retreat along the normal on a force stop")
     workspace_min_m: tuple[float, ...] = _f((0.1, -0.8, -0.2))
     workspace_max_m: tuple[float, ...] = _f((0.9, 0.8, 1.0))
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
 
 
 @dataclass(frozen=True)
@@ -121,12 +157,24 @@ class EnsembleConfig:
     hidden: tuple[int, ...] = _f((200, 200, 200), lo=1)
     lr: float = _f(1e-3, lo=0.0, hi=1.0, lo_open=True)
     epochs: int = _f(50, lo=1, hi=10000)
-    batch_size: int = _f(256, lo=1, hi=1 << 20)
+    # Training cost (vaicam.ma.train, 3 x 200-200-200 members, 2 cores, measured):
+    # compute-bound at ~1.5 MFLOP per transition-epoch. Idle machine: ~75k
+    # transitions/s with 2 torch threads at batch 512 (62k at 256, 79k at 1024),
+    # ~55k/s with 1 thread; with other sessions' jobs on the cores: ~35k/s on 1
+    # thread, 4-22k/s on 2 (pass threads=1 then). 50 epochs x 50k transitions,
+    # SMA + DMA incl. validation: ~75 s idle (2 threads), ~100 s (1 thread),
+    # ~150 s on 1 thread of a shared machine: inside the 3-minute budget.
+    # 512 gives ~4.9k Adam steps at the cap and converged as well as 256 on the
+    # synthetic contact model.
+    batch_size: int = _f(512, lo=1, hi=1 << 20)
     force_noise_std_n: float = _f(0.05, lo=0.0, hi=10.0, doc="noise on f_z during training")
     lr_factor: float = _f(0.5, lo=0.0, hi=1.0, lo_open=True)
     lr_patience: int = _f(3, lo=0, hi=1000)
     stride: int = _f(5, lo=1, hi=1000, doc="keep every n-th transition (1 kHz is correlated)")
-    max_train_transitions: int = _f(200_000, lo=100)
+    # 50k (was 200k, ~4.5 min per model at 2 threads): the training-time budget above;
+    # = 250 s of contact data at stride 5. Cap the validation set too (e.g. 1/3 of
+    # this): each validation transition costs ~1/3 of a training one per epoch.
+    max_train_transitions: int = _f(50_000, lo=100)
 
 
 @dataclass(frozen=True)

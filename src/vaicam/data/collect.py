@@ -49,6 +49,15 @@ def run_plan(plan: EpisodePlan, base: VaicamConfig, controller: str = "dfc", opt
     return run_episode(cfg, position_ref=pos_ref, optimizer=optimizer, layout=layout)
 
 
+#: Metrics that depend on the machine, not on the episode: kept out of the files so
+#: that the same seed gives byte-identical datasets (whatever the worker count).
+TIMING_KEYS = ("wall_time_s", "realtime_factor")
+
+
+def deterministic_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in metrics.items() if k not in TIMING_KEYS}
+
+
 def _sidecar(path: Path) -> Path:
     return path.with_suffix(".sha256")
 
@@ -70,11 +79,11 @@ def _collect_task(task: tuple[dict, dict, str]) -> dict[str, Any]:
     metrics: dict[str, Any] | None = None
     if not reusable(path):
         res = run_plan(plan, from_dict(cfg_d))
+        metrics = deterministic_metrics(res.metrics)
         sha = write_episode(path, res.columns, metadata={"plan": plan.to_dict(),
-                                                          "metrics": res.metrics,
+                                                          "metrics": metrics,
                                                           "version": __version__})
         atomic_write_text(_sidecar(path), sha + "\n")
-        metrics = res.metrics
     return {"file": path.name, "split": plan.split, "params": plan.to_dict(), "metrics": metrics}
 
 

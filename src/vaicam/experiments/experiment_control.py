@@ -38,7 +38,7 @@ def _model(model_dir: str, layout: str):
 
 def _control_task(task: tuple) -> dict[str, Any]:
     """Worker: one controller on one planned test episode (or its cached result)."""
-    from vaicam.data.collect import run_plan
+    from vaicam.data.collect import deterministic_metrics, run_plan
     from vaicam.experiments.controllers import make_residual_controller
 
     plan_d, cfg_d, controller, model_dir, model_sha, cache_path, want_trace = task
@@ -57,7 +57,7 @@ def _control_task(task: tuple) -> dict[str, Any]:
     res = run_plan(plan, cfg, controller, optimizer, layout)
     c = res.columns
     seg = c["phase"] == 2
-    out = {"key": key, "metrics": res.metrics,
+    out = {"key": key, "metrics": deterministic_metrics(res.metrics),
            "fallback_fraction": float(c["fallback"][seg].mean()) if seg.any() else 0.0}
     atomic_write_json(cache, out)
     if want_trace:

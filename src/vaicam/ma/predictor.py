@@ -2,29 +2,44 @@
 
 The residual optimizer asks, at every 1 ms control step, for the next-step force
 ``f_hat(z_c) = f_z + mean_m delta_f_m(s, z_c)`` and the members' spread for K
-candidate setpoints ``z_c`` around the DFC output, all sharing the same state
-``s``. :class:`FastEnsemblePredictor` exploits that structure:
+candidate setpoints ``z_c`` around the DFC output, all sharing the state ``s``.
+:class:`FastEnsemblePredictor` exploits that structure (M members, H units):
 
-* Layer 1 is affine in the input ``x_n = ((s - mu_s)/sigma_s, (z_c - mu_a)/sigma_a)``,
-  so its pre-activation splits into a part shared by all candidates and a
-  rank-1 part,
+* **Layer 1 is rank-1 in the candidates.** With ``x_n = (s_n, z_n)``,
 
-      a1[m, k, :] = c[m] + z_n,k * w1a[m],    c[m] = s_n W1s[m] + b1[m],
+      a1[m, k] = c[m] + z_n,k w1a[m],    c[m] = s_n W1s[m] + b1[m],
 
-  computed once per member (``c``: an ``n_state x H`` mat-vec) plus one outer
-  product, instead of K ``(n_state+1) x H`` mat-vecs.
-* Layers 2..L-1 are one batched GEMM over members each, ``(M, K, H) @ (M, H, H)``.
-  Their bias rides along inside the GEMM: every activation buffer carries a
-  trailing column of ones and every weight matrix a trailing bias row, so a
-  layer costs exactly one ``np.matmul(..., out=)`` and one in-place ``np.maximum``.
-* Only the ``f_z`` output column is evaluated in the last layer, with the
-  target de-normalisation folded into its weights, so it yields ``delta_f`` in N.
+  so the state's share ``c`` is one ``(n_state+1) x H`` mat-vec per member and
+  the K candidates add an outer product (one ``K x 2 x H`` BLAS call). The
+  centring ``x - mu`` is computed in float64 (``z ~ 0.1 m`` against
+  ``sigma_z ~ 1 mm``) and cast on store; the ``1/sigma`` scaling is folded into
+  the layer-1 weights.
+* **Layers 2..L-1** are one batched GEMM each, ``(M, K, H+1) @ (M, H+1, H)``; the
+  bias rides inside the GEMM via a trailing column of ones in every activation
+  buffer and a trailing bias row in every weight matrix.
+* **Output:** only the ``f_z`` column, with the target de-normalisation folded
+  into its weights, so it yields ``delta_f`` in newtons; the members' mean and
+  deviations come out of one ``(M+1) x M x K`` GEMM.
 
-Everything runs in float32 (the torch model's precision; float64 is ~2x slower
-here, see :func:`time_predict`) in buffers preallocated for ``max_candidates``;
-the views of those buffers for a given K are built once and cached, so a call
-allocates no array memory. The state and candidates are normalised in float64
-before the cast, so ``z ~ 0.1 m`` loses no precision against ``sigma_z ~ 1 mm``.
+The two ``(M, K, H+1) @ (M, H+1, H)`` GEMMs are ~90 % of the time at K = 61
+(OpenBLAS SkylakeX sgemm, ~55 GFLOP/s on one core here); the 12 other numpy
+calls (~0.5-1 us each) are what remains at K <= 7, so their count is kept
+small. Evaluated and dropped: an exact "switching units only" layer 2 (over a
++-3 mm grid, units active on the whole range enter through two mat-vecs, and
+only the 20-45 % that change sign need the GEMM); its ~25 extra calls and
+weight gathers ate the saving unless fewer than ~15 % of the units switch
+(331 -> 262 us at 11 %, no gain at 45 %).
+
+Everything runs in float32 (the torch model's precision; float64 costs ~2x,
+see :func:`time_predict`) in buffers allocated once per K (first call, or
+:meth:`FastEnsemblePredictor.prepare`); the ReLU is an ``np.maximum`` against a
+zeros array of the same shape (numpy's scalar-broadcast path is ~2x slower).
+What a call still allocates is small and transient: view objects and numpy's
+casting buffers (< 16 kB in all, no growth across calls).
+
+BLAS threads: numpy's OpenBLAS may run these GEMMs on 2 threads; on a loaded
+machine (parallel simulation workers) set ``OPENBLAS_NUM_THREADS=1`` before
+numpy is imported, as the timings quoted here were taken with.
 """
 
 from __future__ import annotations
@@ -40,32 +55,20 @@ from vaicam.ma.layouts import ForcePredictor, StateLayout
 class _Buffers(NamedTuple):
     """Contiguous work buffers for one candidate count K (allocated once per K)."""
 
-    zaug: np.ndarray       # (K, 2): [z_n,k, 1], compute dtype
-    z64: np.ndarray        # (K,) float64 scratch for the candidate normalisation
-    hs: tuple[np.ndarray, ...]           # per hidden layer (M, K, H_l + 1), last column == 1
-    outs: tuple[np.ndarray, ...]         # GEMM targets hs[l+1][:, :, :-1] (views)
-    zeros: tuple[np.ndarray, ...]        # (M, K, H_l + 1) zeros, ReLU operand
-    y: np.ndarray          # (M, K, 1) per-member delta f_z [N]
-    y2: np.ndarray         # (M, K) view of y
-    mean: np.ndarray       # (K,) float64
-    dev: np.ndarray        # (M, K) float64
+    zaug: np.ndarray                 # (K, 2): [z_k - mu_a, 1], compute dtype
+    zn: np.ndarray                   # (K,) view zaug[:, 0]
+    hs: tuple[np.ndarray, ...]       # per hidden layer (M, K, H_l + 1), last column == 1
+    outs: tuple[np.ndarray, ...]     # GEMM targets hs[l][:, :, :-1], l >= 1 (views)
+    zeros: tuple[np.ndarray, ...]    # (M, K, H_l + 1) zeros, the ReLU operand
+    y: np.ndarray                    # (M, K, 1) per-member delta f_z [N]
+    y2: np.ndarray                   # (M, K) view of y
+    stat: np.ndarray                 # (M + 1, K): deviations / sqrt(M), then the mean
+    dev: np.ndarray                  # (M, K) view stat[:M]
+    mean: np.ndarray                 # (K,) view stat[M]
 
 
 class FastEnsemblePredictor:
     """:class:`~vaicam.ma.layouts.ForcePredictor` backed by a trained ensemble (numpy only).
-
-    Per call with K candidates (M members, H units per hidden layer), in order:
-
-    1. ``s_n = (s - mu_s) / sigma_s`` and ``c[m] = [s_n, 1] @ [W1s[m]; b1[m]]``
-       (one ``(n_state+1) x H`` mat-vec per member: the state's share of layer 1);
-    2. ``h1[m] = relu([z_n, 1] @ [w1a[m]; c[m]])`` (a ``K x 2 x H`` GEMM = the outer
-       product ``z_n w1a[m]^T`` plus ``c[m]`` broadcast, in one BLAS call);
-    3. ``h_l[m] = relu([h_{l-1}[m], 1] @ [W_l[m]; b_l[m]])``, ``l = 2..L-1``;
-    4. ``delta_f[m] = [h_{L-1}[m], 1] @ [W_L[m, :, f]; b_L[m, f]] * sigma_f + mu_f``;
-    5. ``out_mean = f_z + mean_m delta_f[m]``, ``out_spread = std_m delta_f[m]`` (float64).
-
-    The buffers for a K are allocated on the first call with that K (or by
-    :meth:`prepare`); later calls with that K allocate no array memory.
 
     Args:
         model: an :class:`~vaicam.ma.ensemble.EnsembleModel` (or a
@@ -73,6 +76,8 @@ class FastEnsemblePredictor:
         max_candidates: largest K a call may pass.
         dtype: compute precision of the layers (float32 default; float64 possible).
         layout: only needed when ``model`` is a bare ``BatchedEnsemble``.
+
+    One instance owns its work buffers: do not share it between threads.
     """
 
     def __init__(self, model: Any, max_candidates: int = 256, dtype: Any = np.float32,
@@ -100,30 +105,34 @@ class FastEnsemblePredictor:
         x_mean, x_std = f64(module.x_mean), f64(module.x_std)
         y_mean, y_std = f64(module.y_mean), f64(module.y_std)
         self.members = M = module.members
-        self.hidden = tuple(module.hidden)
+        self.hidden = H = tuple(module.hidden)
         self._force_index = fi
-        self._inv_m = 1.0 / M
+        # Member statistics as one small GEMM: rows 0..M-1 of C give the deviations
+        # from the mean divided by sqrt(M) (so their squares sum to the population
+        # variance), row M gives the mean.
+        C = np.vstack([(np.eye(M) - 1.0 / M) / np.sqrt(M), np.full((1, M), 1.0 / M)])
+        self._C = np.ascontiguousarray(C, dtype=dt)
 
-        def ones_col(a: np.ndarray, one: float) -> np.ndarray:
-            """Append a last column: 0 for weight rows, ``one`` for the bias row."""
-            pad = np.zeros((*a.shape[:-1], 1))
-            pad[..., -1, 0] = one
-            return np.concatenate([a, pad], axis=-1)
-
-        # Input normalisation, done in float64 on the (tiny) state and candidate vectors.
-        self._mu_s, self._inv_sd_s = x_mean[:ns].copy(), 1.0 / x_std[:ns]
-        self._mu_a, self._inv_sd_a = float(x_mean[ns]), float(1.0 / x_std[ns])
-        self._s64 = np.empty(ns, dtype=np.float64)
-        self._sn_aug = np.ones(ns + 1, dtype=dt)                            # [s_n, 1]
-        self._sn = self._sn_aug[:ns]
-        # Layer 1, state block with the bias row: (M, ns+1, H1+1); its ones column
-        # gives c[m, H1] = 1, which then becomes the ones column of h1.
-        W1s = np.concatenate([Ws[0][:, :ns, :], bs[0][:, None, :]], axis=1)
-        self._W1s_aug = np.ascontiguousarray(ones_col(W1s, 1.0), dtype=dt)
-        # L1[m] = [w1a[m]; c[m]] (M, 2, H1+1): row 0 = action row of W1 (0 in the
-        # ones column), row 1 = c[m], rewritten by every call.
-        self._L1 = np.zeros((M, 2, self.hidden[0] + 1), dtype=dt)
-        self._L1[:, 0, :-1] = Ws[0][:, ns, :]
+        # Input centring x - mu is done in float64 (z ~ 0.1 m vs sigma_z ~ 1 mm) and
+        # cast on store; the 1/sigma scaling is folded into the layer-1 weights.
+        self._mu_s, self._mu_a = x_mean[:ns].copy(), float(x_mean[ns])
+        # Not used by the hot path; read by vaicam.control.supervisor.input_stats_of.
+        self._inv_sd_s, self._inv_sd_a = 1.0 / x_std[:ns], float(1.0 / x_std[ns])
+        self.input_mean: tuple[float, ...] = tuple(float(v) for v in x_mean)
+        self.input_std: tuple[float, ...] = tuple(float(v) for v in x_std)
+        self._sc_aug = np.ones(ns + 1, dtype=dt)                       # [s - mu_s, 1]
+        self._sc = self._sc_aug[:ns]
+        # Layer 1, state block (rows / sigma_s) plus bias row, with a ones column:
+        # (M, ns+1, H1+1), so that c[m, H1] = 1 becomes the ones column of h1.
+        W1s = np.zeros((M, ns + 1, H[0] + 1))
+        W1s[:, :ns, :-1] = Ws[0][:, :ns, :] / x_std[:ns, None]
+        W1s[:, ns, :-1] = bs[0]
+        W1s[:, ns, -1] = 1.0
+        self._W1s_aug = np.ascontiguousarray(W1s, dtype=dt)
+        # L1[m] = [w1a[m] / sigma_a; c[m]] (M, 2, H1+1): row 0 = action row of W1
+        # (0 in the ones column), row 1 = c[m], rewritten by every call.
+        self._L1 = np.zeros((M, 2, H[0] + 1), dtype=dt)
+        self._L1[:, 0, :-1] = Ws[0][:, ns, :] / x_std[ns]
         self._c = self._L1[:, 1, :]
         # Hidden layers 2..L-1 with the bias appended as a last weight row.
         self._W_aug = tuple(
@@ -133,7 +142,8 @@ class FastEnsemblePredictor:
         sd_f, mu_f = y_std[fi], y_mean[fi]
         w_out = np.concatenate([Ws[-1][:, :, fi] * sd_f,
                                 (bs[-1][:, fi] * sd_f + mu_f)[:, None]], axis=1)
-        self._w_out = np.ascontiguousarray(w_out[:, :, None], dtype=dt)     # (M, H_last+1, 1)
+        self._w_out = np.ascontiguousarray(w_out[:, :, None], dtype=dt)  # (M, H_last+1, 1)
+
         self._buffers: dict[int, _Buffers] = {}
 
     def prepare(self, *Ks: int) -> None:
@@ -149,14 +159,14 @@ class FastEnsemblePredictor:
         if buf is not None:
             return buf
         M, dt = self.members, self.dtype
-        zaug = np.ones((K, 2), dtype=dt)
         hs = tuple(np.ones((M, K, h + 1), dtype=dt) for h in self.hidden)
-        buf = _Buffers(zaug=zaug, z64=np.empty(K), hs=hs,
+        y = np.empty((M, K, 1), dtype=dt)
+        zaug = np.ones((K, 2), dtype=dt)
+        stat = np.empty((M + 1, K), dtype=dt)
+        buf = _Buffers(zaug=zaug, zn=zaug[:, 0], hs=hs,
                        outs=tuple(h[:, :, :-1] for h in hs[1:]),
                        zeros=tuple(np.zeros_like(h) for h in hs),
-                       y=np.empty((M, K, 1), dtype=dt), y2=None, mean=np.empty(K),
-                       dev=np.empty((M, K)))
-        buf = buf._replace(y2=buf.y[:, :, 0])
+                       y=y, y2=y[:, :, 0], stat=stat, dev=stat[:M], mean=stat[M])
         self._buffers[K] = buf
         return buf
 
@@ -165,57 +175,64 @@ class FastEnsemblePredictor:
         """``out_mean[:K] = f_z + mean_m delta_f_m``, ``out_spread[:K] = std_m delta_f_m`` [N].
 
         See :meth:`vaicam.ma.layouts.ForcePredictor.predict_force`. Hot path: every
-        operation writes into a preallocated buffer (``out=``); the number of numpy
-        calls is kept small on purpose (each costs ~1 us, as much as the GEMMs at K=5).
+        array operation writes into a preallocated buffer (``out=``), and the number
+        of numpy calls is kept small on purpose (each costs ~0.5-1 us, a fifth of
+        the whole evaluation at K = 5).
         """
         K = z_cmd.shape[0]
         b = self._buffers.get(K)
         if b is None:
             b = self._buffers_for(K)
-        # 1. s_n (float64, then cast by the ufunc) and c[m] = [s_n, 1] @ [W1s; b1].
-        np.subtract(state, self._mu_s, out=self._s64)
-        np.multiply(self._s64, self._inv_sd_s, out=self._sn)
-        np.matmul(self._sn_aug, self._W1s_aug, out=self._c)
-        # 2. Layer 1 for all candidates: h1 = relu([z_n, 1] @ [w1a; c]).
-        np.subtract(z_cmd, self._mu_a, out=b.z64)
-        np.multiply(b.z64, self._inv_sd_a, out=b.zaug[:, 0])
+        # 1. Centred state (float64, cast on store) and c[m] = [s - mu_s, 1] @ [W1s; b1].
+        np.subtract(state, self._mu_s, out=self._sc)
+        np.matmul(self._sc_aug, self._W1s_aug, out=self._c)
+        # 2. Centred candidates (float64, cast on store) next to the ones column.
+        np.subtract(z_cmd, self._mu_a, out=b.zn)
+        # 3. Layer 1 for all candidates: h1 = relu([z - mu_a, 1] @ [w1a / sigma_a; c]).
         h = b.hs[0]
         np.matmul(b.zaug, self._L1, out=h)
-        # ReLU against a zeros array of the same shape: ~2x faster than a scalar 0.
         np.maximum(h, b.zeros[0], out=h)
-        # 3. Layers 2..L-1: one batched GEMM each (bias via the ones column) + ReLU.
+        # 4. Layers 2..L-1: one batched GEMM each (bias via the ones column) + ReLU.
         for W, out, h_next, zeros in zip(self._W_aug, b.outs, b.hs[1:], b.zeros[1:],
                                          strict=True):
             np.matmul(h, W, out=out)
             np.maximum(h_next, zeros, out=h_next)
             h = h_next
-        # 4. Per-member delta f_z [N] (de-normalisation folded into the weights).
+        # 5. Per-member delta f_z [N] (de-normalisation folded into the weights).
         np.matmul(h, self._w_out, out=b.y)
-        # 5. Mean and population std over members, in float64.
-        np.add.reduce(b.y2, axis=0, out=b.mean)
-        np.multiply(b.mean, self._inv_m, out=b.mean)
-        np.subtract(b.y2, b.mean, out=b.dev)
+        # 6. Mean and population std over members (one GEMM + 4 element-wise calls).
+        np.matmul(self._C, b.y2, out=b.stat)
         np.multiply(b.dev, b.dev, out=b.dev)
         # (Slicing the caller's arrays is skipped when they are exactly K long.)
         om = out_mean if out_mean.shape[0] == K else out_mean[:K]
         osp = out_spread if out_spread.shape[0] == K else out_spread[:K]
         np.add.reduce(b.dev, axis=0, out=osp)
-        np.multiply(osp, self._inv_m, out=osp)
         np.sqrt(osp, out=osp)
         np.add(b.mean, state[self._force_index], out=om)
 
 
-def time_predict(pred: ForcePredictor, K: int, n: int = 2000, seed: int = 0) -> float:
+def time_predict(pred: ForcePredictor, K: int, n: int = 2000, seed: int = 0,
+                 state: np.ndarray | None = None, center_m: float | None = None,
+                 half_width_m: float = 0.003) -> float:
     """Median wall time of one ``predict_force`` call with K candidates [microseconds].
 
-    Uses a plausible contact state (z = 0.095 m, f_z = 12 N, v = 0.2 m/s) and
-    candidates spanning +-3 mm; the calls are timed in 10 blocks of ``n/10``.
+    Args:
+        pred: any ForcePredictor.
+        K: number of candidates, evenly spread over ``center_m +- half_width_m``.
+        n: number of timed calls (in 10 blocks; the median block is reported).
+        seed: jitters the candidates by < 1 um.
+        state: the state to use; default a plausible contact state (z = 0.095 m,
+            zdot = 0, v = 0.2 m/s, f_z = 12 N).
+        center_m: grid centre; default ``z - 0.002`` m (pressing).
     """
-    state = np.zeros(pred.layout.n_state)
-    values = {"z_m": 0.095, "zdot_mps": 0.0, "v_tan_mps": 0.2, "f_z_n": 12.0}
-    for i, name in enumerate(pred.layout.state_columns):
-        state[i] = values.get(name, 0.0)
-    z = 0.093 + np.linspace(-0.003, 0.003, K) + 1e-6 * np.random.default_rng(seed).random(K)
+    if state is None:
+        values = {"z_m": 0.095, "zdot_mps": 0.0, "v_tan_mps": 0.2, "f_z_n": 12.0}
+        state = np.array([values.get(c, 0.0) for c in pred.layout.state_columns])
+    state = np.asarray(state, dtype=np.float64)
+    if center_m is None:
+        center_m = float(state[pred.layout.state_columns.index("z_m")]) - 0.002
+    rng = np.random.default_rng(seed)
+    z = center_m + np.linspace(-half_width_m, half_width_m, K) + 1e-7 * rng.random(K)
     out_mean, out_spread = np.empty(K), np.empty(K)
     for _ in range(min(200, n)):
         pred.predict_force(state, z, out_mean, out_spread)

@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from vaicam.config import EnsembleConfig, to_dict
-from vaicam.errors import DatasetError
+from vaicam.errors import DatasetError, VaicamError
 from vaicam.io import atomic_path
 from vaicam.ma.ensemble import BatchedEnsemble, EnsembleModel
 from vaicam.ma.layouts import StateLayout
@@ -84,8 +84,8 @@ def _member_mse(module: BatchedEnsemble, x_n: torch.Tensor,
 
 def train_ensemble(X_train: np.ndarray, Y_train: np.ndarray, X_val: np.ndarray,
                    Y_val: np.ndarray, layout: StateLayout, cfg: EnsembleConfig, seed: int,
-                   progress: bool = True,
-                   threads: int | None = None) -> tuple[EnsembleModel, dict[str, Any]]:
+                   progress: bool = True, threads: int | None = None,
+                   precision: str = "float32") -> tuple[EnsembleModel, dict[str, Any]]:
     """Train the MA ensemble on transitions from :func:`~vaicam.ma.transitions.build_transitions`.
 
     Args:
@@ -96,16 +96,28 @@ def train_ensemble(X_train: np.ndarray, Y_train: np.ndarray, X_val: np.ndarray,
             lr_patience (``stride``/``max_train_transitions`` apply when building X).
         seed: seeds initial weights, shuffling and noise.
         progress: show a tqdm bar over epochs (only if stdout is a terminal).
-        threads: torch intra-op threads for the duration of the call (None: leave as is).
+        threads: torch intra-op threads for the duration of the call (None: leave as
+            is). Pass 1 when other CPU-heavy processes share the machine: measured
+            here, 2 threads give ~75k transitions/s on an idle 2-core machine but
+            ~6k/s when two other processes keep both cores busy (OpenMP threads
+            waiting on each other), while 1 thread keeps ~35-55k/s in both cases.
+        precision: ``"float32"`` (default, the paper) or ``"bfloat16"``: the forward
+            pass under ``torch.autocast`` (AMX on this CPU), weights and loss in
+            float32. Measured on the synthetic contact model (1 thread): 2.2x the
+            throughput, but after the same 15 epochs a 1.5x higher validation
+            loss (next-force RMSE 0.041 vs 0.025 N); with the time saved spent on
+            more epochs it caught up. Opt-in only.
 
     Returns:
         ``(model, history)``; ``model`` carries the best-epoch weights and
         ``history = {train_loss, val_loss, val_loss_fused, lr: per-epoch lists,
         best_epoch (0-based index into those lists), best_val_loss, wall_time_s,
-        n_train, n_val, transitions_per_s, seed, threads}``. Losses are MSE in
+        n_train, n_val, transitions_per_s, seed, threads, precision}``. Losses are MSE in
         normalised target space (``val_loss``: mean over members; ``val_loss_fused``:
         of the members' mean).
     """
+    if precision not in ("float32", "bfloat16"):
+        raise ValueError(f"precision must be 'float32' or 'bfloat16', got {precision!r}")
     n_state = layout.n_state
     Xt = _as_tensor("X_train", X_train, n_state + 1)
     Yt = _as_tensor("Y_train", Y_train, n_state)
@@ -116,12 +128,13 @@ def train_ensemble(X_train: np.ndarray, Y_train: np.ndarray, X_val: np.ndarray,
                            f"{Yt.shape[0]}, val {Xv.shape[0]} vs {Yv.shape[0]}")
     gen = torch.Generator().manual_seed(int(seed))
     with _torch_threads(threads):
-        return _train(Xt, Yt, Xv, Yv, layout, cfg, int(seed), gen, progress, threads)
+        return _train(Xt, Yt, Xv, Yv, layout, cfg, int(seed), gen, progress, threads, precision)
 
 
 def _train(Xt: torch.Tensor, Yt: torch.Tensor, Xv: torch.Tensor, Yv: torch.Tensor,
            layout: StateLayout, cfg: EnsembleConfig, seed: int, gen: torch.Generator,
-           progress: bool, threads: int | None) -> tuple[EnsembleModel, dict[str, Any]]:
+           progress: bool, threads: int | None,
+           precision: str) -> tuple[EnsembleModel, dict[str, Any]]:
     t0 = time.perf_counter()
     n_state, M = layout.n_state, cfg.members
     module = BatchedEnsemble(n_state + 1, n_state, cfg.hidden, M, generator=gen)
@@ -153,7 +166,9 @@ def _train(Xt: torch.Tensor, Yt: torch.Tensor, Xv: torch.Tensor, Yv: torch.Tenso
             xb, yb = Xt_n[idx], Yt_n[idx]                          # [M, b, n_in], [M, b, n_out]
             if noise_n > 0:
                 xb[..., fi] += noise_n * torch.randn(idx.shape, generator=gen)
-            err = module.forward_normalized(xb) - yb
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"):
+                out = module.forward_normalized(xb)
+            err = out.float() - yb
             loss_m = (err * err).mean(dim=(1, 2))                  # [M]: each member's MSE
             opt.zero_grad(set_to_none=True)
             loss_m.sum().backward()
@@ -173,16 +188,19 @@ def _train(Xt: torch.Tensor, Yt: torch.Tensor, Xv: torch.Tensor, Yv: torch.Tenso
             best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
         bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", lr=f"{lr:.1e}")
     bar.close()
-    if best_state is not None:  # None only if every validation loss was NaN
-        module.load_state_dict(best_state)
+    if best_state is None:
+        raise VaicamError(f"training of the {layout.name} ensemble diverged: the validation "
+                          "loss was NaN in every epoch (lower ensemble.lr?)")
+    module.load_state_dict(best_state)
     module.eval()
     wall = time.perf_counter() - t0
     hist.update(best_epoch=best_epoch, best_val_loss=best_val, wall_time_s=wall,
                 n_train=int(n), n_val=int(Xv.shape[0]),
                 transitions_per_s=float(n * cfg.epochs / wall), seed=seed,
-                threads=threads if threads is not None else torch.get_num_threads())
+                threads=threads if threads is not None else torch.get_num_threads(),
+                precision=precision)
     meta = {"training_config": to_dict(cfg), "seed": seed, "best_epoch": best_epoch,
-            "best_val_loss": best_val}
+            "best_val_loss": best_val, "precision": precision}
     return EnsembleModel(module, layout, meta), hist
 
 
