@@ -66,7 +66,8 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
     from vaicam.experiments.experiment_control import run_experiment_control
     from vaicam.experiments.experiment_ma import run_experiment_ma
     from vaicam.experiments.report import write_report
-    from vaicam.ma.pipeline import train_model
+    from vaicam.experiments.runner import run_tasks
+    from vaicam.ma.pipeline import train_task
 
     out = Path(out)
     if fresh and out.exists():
@@ -83,10 +84,11 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
         timer.run(f"collect_{p}", dataset_is_complete(data[p], p, profile, seed),
                   lambda p=p: collect(p, profile, data[p], seed=seed, workers=workers, cfg=cfg,
                                       progress=progress, executor=executor))
-    for p in ("sma", "dma"):
-        timer.run(f"train_{p}", _model_is_complete(models[p], data[p]),
-                  lambda p=p: train_model(data[p], p, models[p], cfg=cfg, seed=seed,
-                                          progress=progress))
+    todo = [p for p in ("sma", "dma") if not _model_is_complete(models[p], data[p])]
+    # Both models train side by side, one torch thread each (see ma.pipeline).
+    timer.run("train_models", not todo, lambda: run_tasks(
+        train_task, [(str(data[p]), p, str(models[p]), to_dict(cfg), seed) for p in todo],
+        workers=min(len(todo), workers or 2), desc="train", progress=progress))
     ma_json, ctrl_json = out / "ma" / "ma.json", out / "control" / "control.json"
     key = _inputs_key(models, data["test"], cfg)
     timer.run("experiment_ma", _stage_done(out / "ma", ma_json, key),

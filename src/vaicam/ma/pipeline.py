@@ -31,9 +31,12 @@ def load_transitions(data_dir: str | Path, layout_name: str, split: str, stride:
 
 def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
                 cfg: VaicamConfig | None = None, seed: int = 0, progress: bool = True,
-                threads: int | None = None) -> dict[str, Any]:
+                threads: int | None = 1) -> dict[str, Any]:
     """Train an ensemble on ``data_dir`` and write ``model.safetensors`` + ``model.json``.
 
+    ``threads = 1`` by default: two torch threads are only ~1.4x faster on an idle
+    2-core machine and up to 8x slower when other jobs share the cores; the study
+    trains its two models side by side in two processes instead.
     Returns the training history.
     """
     from vaicam.ma.checkpoint import save_checkpoint
@@ -45,8 +48,10 @@ def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
     out = ensure_writable_dir(out_dir)
     X, Y = load_transitions(data_dir, layout_name, "train", ec.stride, ec.max_train_transitions,
                             seed)
-    # Validation: every transition (stride 1 would be ~10x more of the same; keep the stride).
-    Xv, Yv = load_transitions(data_dir, layout_name, "val", ec.stride, None, seed + 1)
+    # Validation: same stride, capped at a third of the training cap (each validation
+    # transition costs about a third of a training one per epoch).
+    Xv, Yv = load_transitions(data_dir, layout_name, "val", ec.stride,
+                              max(1000, ec.max_train_transitions // 3), seed + 1)
     model, history = train_ensemble(X, Y, Xv, Yv, layout, ec, seed=seed, progress=progress,
                                     threads=threads)
     fingerprint = dataset_fingerprint(data_dir)
@@ -54,3 +59,13 @@ def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
                     extra={"data_dir": str(Path(data_dir).resolve()), "seed": seed})
     plot_loss_curve(history, out / "loss_curve.png")
     return history
+
+
+def train_task(task: tuple) -> dict[str, Any]:
+    """Worker entry point: one model (used to train SMA and DMA side by side)."""
+    from vaicam.config import from_dict
+
+    data_dir, layout_name, out_dir, cfg_d, seed = task
+    history = train_model(data_dir, layout_name, out_dir, cfg=from_dict(cfg_d), seed=seed,
+                          progress=False, threads=1)
+    return {k: history[k] for k in ("n_train", "best_val_loss", "wall_time_s")}
