@@ -243,6 +243,18 @@ def build_parser() -> argparse.ArgumentParser:
 _EXTRA_COMMANDS: list[Callable] = []
 
 
+def _single_threaded_blas():
+    """One BLAS thread per process: vaicam parallelises over processes, and the tiny
+    matrices of the control loop get slower (up to 8x under load) with more threads."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a core dependency
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -250,7 +262,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        with _single_threaded_blas():
+            return int(args.func(args) or 0)
     except VaicamError as exc:
         print(f"vaicam: error: {exc}", file=sys.stderr)
         return 2
