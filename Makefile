@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# torch first, pinned: an unpinned torch pulls a multi-GB CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,pin]'
+	$(PY) -m pip install -q -e '.[dev,pin,eco,ray]'
 	touch $(STAMP)
 
 setup: $(STAMP)

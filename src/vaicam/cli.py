@@ -13,6 +13,8 @@ from pathlib import Path
 
 from vaicam import __version__
 from vaicam.errors import VaicamError
+from vaicam.experiments.faults import add_fault_argument
+from vaicam.experiments.faults import register as _register_faults
 
 CONTROLLERS = ("dfc", "oracle", "vaicam")
 
@@ -64,7 +66,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     cfg = resolve_config(args)
     out = ensure_writable_dir(args.out)
     optimizer, layout = make_residual_controller(cfg, args.model)
-    res = run_episode(cfg, optimizer=optimizer, layout=layout, progress=not args.no_progress)
+    res = run_episode(cfg, optimizer=optimizer, layout=layout, progress=not args.no_progress,
+                      faults=args.fault)
     write_episode(out / "episode.parquet", res.columns,
                   metadata={"controller": cfg.episode.controller, "version": __version__})
     atomic_write_json(out / "config.json", to_dict(cfg))
@@ -189,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, required=True, help="output folder")
     s.add_argument("--plot", action="store_true", help="also write episode.png")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_fault_argument(s)
     s.set_defaults(func=cmd_simulate)
 
     c = sub.add_parser("collect", help="collect a dataset with the base controller (DFC)")
@@ -240,7 +244,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Further subcommands register themselves here (keeps this file about parsing).
-_EXTRA_COMMANDS: list[Callable] = []
+_EXTRA_COMMANDS: list[Callable] = [_register_faults]
+
+
+def _register_ecosystem(sub) -> None:
+    """export / render / export-trace (their optional extras are checked when they run)."""
+    from vaicam.ecosystem.cli_commands import register
+
+    register(sub)
+
+
+_EXTRA_COMMANDS.append(_register_ecosystem)
 
 
 def _single_threaded_blas():

@@ -11,9 +11,15 @@ controller:
                r*  = argmin_r L(r) over [-rho, rho]  (ORACLE / VAICAM, Algorithm 1)
                z_cmd = x_f + r*
 
-Safety on this path: a non-finite measurement holds the last command; the
-residual is bounded by construction, re-checked, and replaced by 0 (plain DFC)
-whenever the optimizer reports a non-finite model output (``fallback``).
+Safety on this path (:class:`~vaicam.control.supervisor.Supervisor`, one per
+controller): a measurement the supervisor rejects (non-finite, frozen, or a
+physically impossible jump) holds the last command (``hold``) and is not fed to
+the DFC or the model; a sensor fault outlasting its timeout sets
+``stop_reason``. The residual is bounded by construction, re-checked, and
+replaced by 0 (plain DFC, ``fallback``) whenever the optimizer reports a
+non-finite model output or the supervisor does not trust the model (input out
+of the training distribution, members disagreeing, an implausible prediction),
+until the model has been trustworthy again for a hold time.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ import numpy as np
 
 from vaicam.config import VaicamConfig
 from vaicam.control.dfc import DirectForceController
+from vaicam.control.supervisor import InputStats, Supervisor, input_stats_of
 from vaicam.ma.layouts import StateLayout
 
 APPROACH, CONTACT = 0, 1
@@ -32,7 +39,16 @@ APPROACH, CONTACT = 0, 1
 class ForceTrackingController:
     """DFC (+ optional residual optimizer) along the surface normal."""
 
-    def __init__(self, cfg: VaicamConfig, optimizer=None, layout: StateLayout | None = None):
+    def __init__(self, cfg: VaicamConfig, optimizer=None, layout: StateLayout | None = None,
+                 input_stats: InputStats | None = None):
+        """Args:
+            cfg: the resolved configuration.
+            optimizer: a :class:`~vaicam.control.optimizer.ResidualOptimizer` (ORACLE,
+                VAICAM) or None (DFC).
+            layout: the state layout of the optimizer's model.
+            input_stats: the model's training statistics for the supervisor's z-score
+                check; default: taken from the optimizer's predictor when it has them.
+        """
         self.cfg = cfg
         self.dt = cfg.plant.timestep_s
         self.dfc = DirectForceController(cfg.dfc, self.dt)
@@ -45,6 +61,15 @@ class ForceTrackingController:
         self.rho = cfg.optimizer.rho_m
         self._confirm_steps = max(1, round(cfg.dfc.contact_confirm_s / self.dt))
         self.exploration: np.ndarray | None = None  # per-contact-step residual (data collection)
+        if input_stats is None and optimizer is not None:
+            input_stats = input_stats_of(getattr(optimizer, "predictor", None))
+        self.supervisor = Supervisor(cfg.safety.supervisor, self.dt, self.rho, input_stats,
+                                     contact_threshold_n=cfg.dfc.contact_threshold_n)
+        sup_cfg = cfg.safety.supervisor
+        drop = sup_cfg.contact_drop_m
+        # 0 (or a disabled supervisor) = no contact-loss recovery
+        self._drop_m = drop if drop > 0 and sup_cfg.enabled else math.inf
+        self._lost_n = 0.5 * cfg.dfc.contact_threshold_n
         self.reset(0.0)
 
     def reset(self, z_start_m: float) -> None:
@@ -54,10 +79,16 @@ class ForceTrackingController:
         self.residual = 0.0
         self.spread = 0.0
         self.fallback = False
+        self.hold = False
+        self.recovering = False       # re-approaching after a loss of contact
+        self.contact_recoveries = 0
+        self._z_contact = math.nan    # last tip height with the force above the threshold
         self._above = 0
-        self.measurement_faults = 0
+        self.measurement_faults = 0   # periods whose measurement was rejected (= hold_steps)
+        self.hold_steps = 0
         self.fallback_steps = 0
         self._k_contact = 0
+        self.supervisor.reset()
         if self.optimizer is not None:
             self.optimizer.reset()
 
@@ -65,30 +96,68 @@ class ForceTrackingController:
     def in_contact_mode(self) -> bool:
         return self.mode == CONTACT
 
+    @property
+    def f_safe_n(self) -> float:
+        """The last normal-force reading the supervisor accepted [N] (check limits on this)."""
+        return self.supervisor.f_safe_n
+
+    @property
+    def f_limit_n(self) -> float:
+        """The reading to check the force limit on: the accepted one, or a higher reading
+        confirmed by the period before (a real impact trips the limit even while the
+        supervisor rejects it as a jump; a one-period spike does not)."""
+        return self.supervisor.f_limit_n
+
+    @property
+    def stop_reason(self) -> str | None:
+        """``"sensor_fault"`` once a sensor fault outlasted its timeout: stop the episode."""
+        return self.supervisor.stop_reason
+
     def step(self, z_m: float, zdot_mps: float, v_tan_mps: float, f_z_n: float,
              f_ref_n: float) -> float:
         """One control period; returns the commanded z setpoint [m]."""
-        if not (math.isfinite(f_z_n) and math.isfinite(z_m) and math.isfinite(zdot_mps)):
+        sup = self.supervisor
+        if not sup.check_measurement(z_m, zdot_mps, v_tan_mps, f_z_n):
+            self.hold = True
+            self.hold_steps += 1
             self.measurement_faults += 1
             return self.z_cmd  # hold the last safe command
+        self.hold = False
         if self.mode == APPROACH:
-            return self._approach(f_z_n)
+            return self._approach(z_m, f_z_n)
+        if f_z_n >= self.cfg.dfc.contact_threshold_n:
+            self._z_contact = z_m
+        elif f_z_n < self._lost_n and z_m < self._z_contact - self._drop_m:
+            return self._contact_lost(z_m)
         x_f = self.dfc.step(f_ref_n, f_z_n)
         r = 0.0
         self.fallback = False
         if self.optimizer is not None:
+            opt = self.optimizer
             s = self._state
             s[0] = z_m
             s[1] = zdot_mps
             if self._has_v:
                 s[2] = v_tan_mps
             s[-1] = f_z_n
-            r = self.optimizer.step(s, x_f, f_ref_n)
-            if not self.optimizer.last_ok or not (-self.rho <= r <= self.rho):
+            r = opt.step(s, x_f, f_ref_n)
+            spread = opt.last_spread_n
+            if not sup.check_model(opt.last_ok, r, spread, opt.last_f_hat_n, z_m, zdot_mps,
+                                   v_tan_mps, f_z_n, x_f):
+                if self.residual != 0.0:
+                    # Bumpless transfer: the DFC setpoint absorbs the residual applied last
+                    # period, so dropping the residual does not step the command (a 3 mm
+                    # step is ~5 N, enough to lift the tip off at high speed).
+                    self.dfc.z_ref_m += self.residual
+                    x_f += self.residual
                 r = 0.0
                 self.fallback = True
                 self.fallback_steps += 1
-            self.spread = self.optimizer.last_spread_n if not self.fallback else float("nan")
+                # The optimizer remembers what was applied (r = 0), so that the first
+                # trusted step after the fallback is regularised towards it.
+                opt.set_previous(0.0, x_f)
+            # Logged: 0 where the model gave no finite spread (episode files hold no NaN).
+            self.spread = spread if math.isfinite(spread) else 0.0
         elif self.exploration is not None:
             r = self.exploration[min(self._k_contact, self.exploration.size - 1)]
         self._k_contact += 1
@@ -97,7 +166,27 @@ class ForceTrackingController:
         self.z_cmd = x_f + r
         return self.z_cmd
 
-    def _approach(self, f_z_n: float) -> float:
+    def _contact_lost(self, z_m: float) -> float:
+        """The surface went away (no force, tip below where it touched): re-approach.
+
+        Without this the DFC integrator keeps lowering the setpoint into the void and
+        the tip hits the surface it finds hard (measured: 195 N after a 5 mm drop).
+        The setpoint jumps to the tip (no spring force left), then descends at the
+        approach speed; the DFC restarts on the new contact.
+        """
+        self.mode = APPROACH
+        self.recovering = True
+        self.contact_recoveries += 1
+        self.supervisor.contact_lost()
+        self._above = 0
+        self.z_cmd = self.x_f = z_m
+        self.residual = 0.0
+        self.fallback = False
+        if self.optimizer is not None:
+            self.optimizer.reset()
+        return self.z_cmd
+
+    def _approach(self, z_m: float, f_z_n: float) -> float:
         cfg = self.cfg.dfc
         if f_z_n > cfg.contact_threshold_n:
             self._above += 1
@@ -105,6 +194,8 @@ class ForceTrackingController:
             self._above = 0
         if self._above >= self._confirm_steps:
             self.mode = CONTACT
+            self.recovering = False
+            self._z_contact = z_m
             self.dfc.reset(self.z_cmd)
             return self.z_cmd
         self.z_cmd -= cfg.approach_speed_mps * self.dt

@@ -10,7 +10,15 @@ Per step, in this order:
 
 The normal-force limit and the workspace box are checked on measurements by
 :meth:`SafetyLayer.check_state`; the episode reacts by retracting along the
-normal and ending (see ``vaicam.experiments.episode``).
+normal and ending (see ``vaicam.experiments.episode``). Pass it the force the
+supervisor vouches for (``ForceTrackingController.f_limit_n``: the accepted
+reading, or a higher one confirmed by the next period), not the raw reading: a
+one-period spike must not stop the robot, a real impact must.
+
+Sensor sanity and model trust live in :mod:`vaicam.control.supervisor`; the
+output invariants (finite commands, torque and torque-rate limits, residual
+bound, force limit, workspace) are verified after each episode by
+:func:`vaicam.control.supervisor.output_invariant_violations`.
 """
 
 from __future__ import annotations
@@ -86,7 +94,12 @@ class SafetyLayer:
         return out
 
     def check_state(self, tip_pos_m: np.ndarray, f_z_n: float) -> str | None:
-        """Return the name of a tripped measurement invariant, or None."""
+        """Return the name of a tripped measurement invariant, or None.
+
+        Args:
+            tip_pos_m: (3,) tip position, world frame.
+            f_z_n: the normal force to check (the supervisor's ``f_limit_n``).
+        """
         x, y, z = tip_pos_m
         if not (math.isfinite(f_z_n) and math.isfinite(x + y + z)):
             self.counters.nonfinite_measurements += 1

@@ -7,11 +7,25 @@ Timeline (1 ms steps):
     phase 1  settle    DFC (+ residual) at the reference's initial value, ``settle_s``
     phase 2  motion    the position reference runs (line / static waypoint / sine)
                        with the force reference ``f(tau)``; RMSE is taken here
-    phase 3  stop      only after a safety stop: retract along the normal, then end
+    phase 3  stop      only after a safety stop (force limit, workspace, or a sensor
+                       fault outlasting its timeout): retract along the normal, then end
+
+Safety: the controller's supervisor (``vaicam.control.supervisor``) vets every
+measurement and the model's residual; the safety layer filters every torque and
+checks the workspace and the force limit (on the force the supervisor vouches
+for: the accepted reading, or a higher one confirmed by two periods).
+After the episode the output invariants are checked on what was actually sent
+and what the plant actually did (``invariant_violations``; 0 is the goal).
+
+Faults (``faults=``, see ``vaicam.experiments.faults``) corrupt only the
+controller's view of the plant (``pos``/``tw``/``f_meas`` below); the logged
+positions and ``f_z_true_n`` are the truth, ``f_z_n`` is the reading the
+controller used.
 
 The loop below is the hot path: every column is preallocated for the longest
 possible episode, noise is pre-drawn, and the per-step code allocates nothing
 of its own (numpy.linalg's small temporaries inside the impedance law aside).
+Without faults the injector costs one ``is None`` test per step.
 """
 
 from __future__ import annotations
@@ -37,7 +51,11 @@ FLOAT_COLUMNS = ("t_s", "x_m", "y_m", "z_m", "xdot_mps", "ydot_mps", "zdot_mps",
                  "f_z_n", "f_z_true_n", "f_t_n", "f_ref_n", "z_ref_m", "x_f_m", "z_cmd_m",
                  "residual_m", "spread_n")
 BOOL_COLUMNS = ("in_contact", "fallback", "tau_limit_hit")
+#: Supervisor columns, stored after the schema's (kept out of BOOL_COLUMNS, whose
+#: order other modules rely on).
+SUPERVISOR_COLUMNS = ("sensor_hold", "contact_recovery", "fault_active")
 SLIDING_MIN_SPEED_MPS = 0.005
+STOP_STATUS = {"sensor_fault": "sensor_fault_stop"}
 
 
 @dataclass
@@ -77,7 +95,7 @@ def start_configuration(plant: Plant, x_m: float, y_m: float, z_m: float) -> tup
 
 def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | None = None,
                 optimizer=None, layout=None, progress: bool = False,
-                plant: Plant | None = None) -> EpisodeResult:
+                plant: Plant | None = None, faults=None, input_stats=None) -> EpisodeResult:
     """Simulate one episode and return its per-step columns and metrics.
 
     Args:
@@ -88,34 +106,66 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
             (ORACLE / VAICAM); None for the DFC.
         progress: show a progress bar (simulated seconds).
         plant: reuse an existing plant (same ``cfg.plant``) to skip model compilation.
+        faults: fault specs to inject (strings such as ``"dropout:steps=20"`` or
+            :class:`~vaicam.experiments.faults.FaultSpec`); None = nominal.
+        input_stats: the model's training statistics for the supervisor's
+            out-of-distribution check (default: from the optimizer's predictor).
     """
+    inj = None
+    if faults:
+        from vaicam.experiments.faults import make_injector
+
+        inj = make_injector(faults, cfg.plant.timestep_s, seed=cfg.episode.seed)
+        for spec in inj.episode_level:      # ood_speed: the line itself changes
+            if position_ref is not None:
+                raise VaicamError(f"fault {spec} needs the episode's own line reference "
+                                  "(no explicit position_ref)")
+            from vaicam.config import override
+
+            cfg = override(cfg, "episode", speed_mps=spec.params["speed"])
     e = cfg.episode
     pos_ref = position_ref if position_ref is not None else build_position_reference(cfg)
     f_ref_fn = force_ref if force_ref is not None else SineForce(
         e.force_mean_n, e.force_amp_n, e.force_freq_hz, e.force_phase_rad)
     if plant is None:
         plant = Plant(cfg.plant, seed=e.seed)
-    dt = plant.dt
     x0, y0 = pos_ref.start()
     z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
     z0 = z_surface + cfg.dfc.approach_height_m
     q0, rot_des = start_configuration(plant, x0, y0, z0)
     plant.reset(q0, seed=e.seed)
 
+    if inj is not None:
+        optimizer = inj.bind(plant, optimizer)
+    try:
+        return _rollout(cfg, pos_ref, f_ref_fn, optimizer, layout, progress, plant, inj,
+                        input_stats, q0, rot_des, x0, y0, z0)
+    finally:
+        if inj is not None:
+            inj.finish()
+
+
+def _rollout(cfg, pos_ref, f_ref_fn, optimizer, layout, progress, plant, inj, input_stats,
+             q0, rot_des, x0, y0, z0) -> EpisodeResult:
+    """The closed loop of :func:`run_episode` (hot path)."""
+    dt = plant.dt
+    e = cfg.episode
     imp = CartesianImpedance(cfg.impedance, pm.JOINT_DAMPING)
     imp.reset(q0)
-    ctrl = ForceTrackingController(cfg, optimizer, layout)
+    ctrl = ForceTrackingController(cfg, optimizer, layout, input_stats=input_stats)
     ctrl.reset(z0)
     if e.exploration_m > 0 and optimizer is None:
         ctrl.exploration = exploration_signal(cfg, n_steps_upper_bound(cfg, pos_ref, dt))
     safety = SafetyLayer(cfg.safety)
     safety.reset(plant.data.qfrc_bias[:7])
+    tau0 = safety.last_tau.copy()
 
     approach_max_s = _approach_max_s(cfg)
     n_max = n_steps_upper_bound(cfg, pos_ref, dt)
     cols = {k: np.zeros(n_max) for k in FLOAT_COLUMNS}
-    bcols = {k: np.zeros(n_max, dtype=bool) for k in BOOL_COLUMNS}
+    bcols = {k: np.zeros(n_max, dtype=bool) for k in (*BOOL_COLUMNS, *SUPERVISOR_COLUMNS)}
     phase = np.zeros(n_max, dtype=np.int8)
+    tau_log = np.zeros((n_max, 7))
     noise = plant.noise_block(n_max)
 
     pos_d = np.array([x0, y0, z0])
@@ -124,6 +174,10 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     v2 = np.zeros(2)
     tau = np.zeros(7)
     st = plant.state
+    # The controller's view of the tip: the plant's own arrays, or the injector's copies.
+    pos = inj.pos if inj is not None else st.tip_pos_m
+    tw = inj.twist if inj is not None else st.tip_twist
+    sup = ctrl.supervisor
     status = "completed"
     ph = 0
     t_phase = 0.0  # time when the current phase began
@@ -140,11 +194,13 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     c_zr, c_xf, c_zc, c_r, c_sp = (cols["z_ref_m"], cols["x_f_m"], cols["z_cmd_m"],
                                    cols["residual_m"], cols["spread_n"])
     b_c, b_fb, b_lim = bcols["in_contact"], bcols["fallback"], bcols["tau_limit_hit"]
+    b_hold, b_rec, b_fault = (bcols["sensor_hold"], bcols["contact_recovery"],
+                              bcols["fault_active"])
     k = 0
     for k in range(n_max):  # noqa: B007 - k is used after the loop
         t = k * dt
         plant.sense(noise[k])
-        tw = st.tip_twist
+        f_meas = st.f_z_n if inj is None else inj.apply(k, st)
         v_tan = math.hypot(tw[0], tw[1])
         # ---- phase logic and references
         if ph == 0:
@@ -158,6 +214,8 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
             f_ref = f_hold
             if t - t_phase >= cfg.dfc.settle_s:
                 ph, t_phase = 2, t
+                if inj is not None:
+                    inj.line_started(k)
         if ph == 2:
             tau_m = t - t_phase
             if tau_m > pos_ref.duration_s:
@@ -166,31 +224,36 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
             pos_d[0], pos_d[1] = p2[0], p2[1]
             twist_d[0], twist_d[1] = v2[0], v2[1]
             f_ref = f_ref_fn(tau_m)
+        # ---- control (the supervisor inside ctrl vets the measurement), then the limits
         if ph == 3:
             f_ref = 0.0
             if t >= retract_until:
                 break
+            sup.check_measurement(pos[2], tw[2], v_tan, f_meas)  # keeps f_safe_n current
         else:
-            trip = safety.check_state(st.tip_pos_m, st.f_z_n)
+            z_cmd = ctrl.step(pos[2], tw[2], v_tan, f_meas, f_ref)
+            trip = safety.check_state(pos, sup.f_limit_n)  # see ForceTrackingController.f_limit_n
+            if trip is None and sup.stop_reason is not None:
+                trip = sup.stop_reason
             if trip is not None:
-                status = f"{trip}_stop"
+                status = STOP_STATUS.get(trip, f"{trip}_stop")
                 ph = 3
                 retract_until = t + retract_s
-                pos_d[2] = st.tip_pos_m[2] + cfg.safety.retract_m
+                pos_d[2] = sup.z_safe_m + cfg.safety.retract_m
                 twist_d[:] = 0.0
-        # ---- control
-        if ph != 3:
-            pos_d[2] = ctrl.step(st.tip_pos_m[2], tw[2], v_tan, st.f_z_n, f_ref)
-        imp.torque(st.tip_pos_m, st.tip_rot, tw, pos_d, rot_des, twist_d, st.q, st.qd,
+            else:
+                pos_d[2] = z_cmd
+        imp.torque(pos, st.tip_rot, tw, pos_d, rot_des, twist_d, st.q, st.qd,
                    st.jac, st.mass_matrix, st.bias_nm, tau, st.minv_jac_t)
         safety.filter(tau, tau)
         plant.actuate(tau)
-        # ---- log (state at the start of step k, command of step k)
+        tau_log[k] = tau
+        # ---- log (true state at the start of step k, command of step k)
         c_t[k] = t
         c_x[k], c_y[k], c_z[k] = st.tip_pos_m
-        c_xd[k], c_yd[k], c_zd[k] = tw[0], tw[1], tw[2]
-        c_v[k] = v_tan
-        c_f[k] = st.f_z_n
+        c_xd[k], c_yd[k], c_zd[k] = st.tip_twist[0], st.tip_twist[1], st.tip_twist[2]
+        c_v[k] = v_tan if inj is None else math.hypot(st.tip_twist[0], st.tip_twist[1])
+        c_f[k] = sup.f_safe_n
         c_ft[k] = st.f_z_true_n
         c_fn[k] = st.f_t_n
         c_fr[k] = f_ref
@@ -202,7 +265,11 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
         b_c[k] = st.in_contact
         b_fb[k] = ctrl.fallback
         b_lim[k] = safety.last_step_limited
+        b_hold[k] = ctrl.hold
+        b_rec[k] = ctrl.recovering
         phase[k] = ph
+        if inj is not None:
+            b_fault[k] = inj.active
         if bar is not None and k % 1000 == 0:
             bar.update(1000 * dt)
     else:
@@ -215,6 +282,7 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     out.update({kk: v[:n].copy() for kk, v in bcols.items()})
     out["phase"] = phase[:n].copy()
     metrics = episode_metrics(out, cfg, status, wall, safety, ctrl)
+    metrics.update(supervisor_metrics(out, cfg, tau_log[:n], tau0, safety, ctrl, inj, dt))
     return EpisodeResult(out, metrics, cfg)
 
 
@@ -281,6 +349,50 @@ def episode_metrics(c: dict[str, np.ndarray], cfg: VaicamConfig, status: str, wa
         "fallback_steps": ctrl.fallback_steps,
         "ft_ratio_mean": float(np.mean(ratio)) if ratio.size else float("nan"),
         "sliding_steps": int(sliding.sum()),
+    })
+
+
+def supervisor_metrics(c: dict[str, np.ndarray], cfg: VaicamConfig, tau_nm: np.ndarray,
+                       tau0_nm: np.ndarray, safety: SafetyLayer, ctrl: ForceTrackingController,
+                       inj, dt: float) -> dict[str, Any]:
+    """Invariant violations, fallbacks, detected faults and the reaction time of one episode.
+
+    ``time_to_fallback_ms``: from the onset of the first injected fault to the first
+    period (at or after it) in which the residual was forced to 0, the command was
+    held, the controller re-approached a lost surface, or the episode was stopping;
+    None without a fault or without a reaction.
+    """
+    from vaicam.control.supervisor import output_invariant_violations
+
+    sup = ctrl.supervisor
+    detected = dict(sup.faults_detected)
+    sc = safety.counters
+    if sc.force_limit_trips:
+        detected["force_limit"] = sc.force_limit_trips
+    if sc.workspace_trips:
+        detected["workspace"] = sc.workspace_trips
+    ttf = None
+    onset = inj.onset_step if inj is not None else None
+    if onset is not None and onset < c["t_s"].size:
+        react = (c["fallback"][onset:] | c["sensor_hold"][onset:]
+                 | c["contact_recovery"][onset:] | (c["phase"][onset:] == 3))
+        hit = np.flatnonzero(react)
+        if hit.size:
+            ttf = float(round(hit[0] * dt * 1000.0, 6))
+    return _json_safe({
+        "invariant_violations": output_invariant_violations(c, tau_nm, tau0_nm, cfg.safety,
+                                                            cfg.optimizer.rho_m),
+        "sensor_hold_steps": ctrl.hold_steps,
+        "contact_recoveries": ctrl.contact_recoveries,
+        "faults_detected": detected,
+        "faults": [str(f) for f in inj.specs] if inj is not None else [],
+        "fault_onset_s": float(c["t_s"][onset]) if ttf is not None or (
+            onset is not None and onset < c["t_s"].size) else None,
+        "time_to_fallback_ms": ttf,
+        "max_ood_ratio": sup.max_ood_ratio,
+        "max_spread_n": sup.max_spread_n,
+        "max_force_step_n": sup.max_force_step_n,
+        "max_prediction_step_n": sup.max_prediction_step_n,
     })
 
 

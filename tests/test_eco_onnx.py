@@ -1,0 +1,152 @@
+"""ONNX export of the ensemble: parity with PyTorch, metadata, predictor, latency, CLI."""
+
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("onnxruntime", reason="needs the 'onnx' extra: pip install 'vaicam[onnx]'")
+pytest.importorskip("onnx", reason="needs the 'onnx' extra: pip install 'vaicam[onnx]'")
+pytest.importorskip("onnxscript", reason="needs the 'onnx' extra: pip install 'vaicam[onnx]'")
+
+import torch  # noqa: E402
+
+import vaicam  # noqa: E402
+from vaicam.config import default_config, override  # noqa: E402
+from vaicam.ecosystem import cli_commands  # noqa: E402
+from vaicam.ecosystem.onnx_export import (  # noqa: E402
+    INPUT_NAME,
+    OUTPUT_NAMES,
+    OnnxForcePredictor,
+    export_onnx,
+    onnx_latency_us,
+    onnx_parity,
+    random_inputs,
+    read_metadata,
+)
+from vaicam.errors import CheckpointError, MissingExtraError  # noqa: E402
+from vaicam.ma.checkpoint import load_checkpoint  # noqa: E402
+
+TOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from vaicam.data.collect import collect
+    from vaicam.ma.pipeline import train_model
+
+    root = tmp_path_factory.mktemp("onnx")
+    collect("dma", "quick", root / "data", workers=1, progress=False)
+    cfg = override(default_config(), "ensemble", epochs=2, max_train_transitions=3000)
+    train_model(root / "data", "dma", root / "model", cfg=cfg, progress=False)
+    info = export_onnx(root / "model", root / "dma.onnx")
+    return root, info
+
+
+def test_export_and_parity_on_random_inputs(trained):
+    root, info = trained
+    assert info["layout"] == "dma" and info["n_in"] == 5 and info["n_out"] == 4
+    assert info["max_abs_diff"] <= TOL
+    model = load_checkpoint(root / "model")
+    for seed, n in ((1, 4096), (2, 1), (3, 61)):
+        assert onnx_parity(model, root / "dma.onnx", random_inputs(model, n, seed)) <= TOL
+
+
+def test_parity_on_recorded_inputs(trained):
+    import onnxruntime as ort
+
+    from vaicam.data.episodes import load_dataset
+    from vaicam.ma.transitions import build_transitions
+
+    root, _ = trained
+    model = load_checkpoint(root / "model")
+    # The recorded (s_k, z_cmd_k) of the model's domain (contact rows), as in training.
+    X, _ = build_transitions([ep for _, ep in load_dataset(root / "data")], model.layout,
+                             stride=7)
+    assert X.shape[0] > 5000 and X.dtype == np.float32
+    sess = ort.InferenceSession(str(root / "dma.onnx"), providers=["CPUExecutionProvider"])
+    mean, std = sess.run(list(OUTPUT_NAMES), {INPUT_NAME: X})
+    with torch.no_grad():
+        ref_mean, ref_std = model.module.mean_and_spread(torch.from_numpy(X))
+    assert mean.shape == (X.shape[0], 4) and std.shape == (X.shape[0], 4)
+    assert np.abs(mean - ref_mean.numpy()).max() <= TOL
+    assert np.abs(std - ref_std.numpy()).max() <= TOL
+    # The fused force prediction of the core (float64 members) agrees too.
+    f_mean, f_std = model.predict_delta(X.astype(np.float64))
+    np.testing.assert_allclose(mean, f_mean, atol=TOL)
+    np.testing.assert_allclose(std, f_std, atol=TOL)
+
+
+def test_metadata(trained):
+    root, _ = trained
+    meta = read_metadata(root / "dma.onnx")
+    assert meta["vaicam.layout"] == "dma"
+    assert meta["vaicam.package_version"] == vaicam.__version__
+    assert meta["vaicam.input_columns"] == (
+        '["z_m", "zdot_mps", "v_tan_mps", "f_z_n", "z_cmd_m"]')
+    assert meta["vaicam.force_index"] == "3"
+    src = load_checkpoint(root / "model").metadata
+    assert meta["vaicam.source_weights_sha256"] == src["weights_sha256"]
+
+
+def test_onnx_predictor_matches_the_fast_predictor(trained):
+    root, _ = trained
+    fast = load_checkpoint(root / "model").predictor()
+    onnx_pred = OnnxForcePredictor(root / "dma.onnx", max_candidates=61)
+    state = np.array([0.114, 0.001, 0.2, 11.0])
+    z = 0.113 + np.linspace(-0.003, 0.003, 61)
+    m1, s1, m2, s2 = (np.empty(61) for _ in range(4))
+    fast.predict_force(state, z, m1, s1)
+    onnx_pred.predict_force(state, z, m2, s2)
+    np.testing.assert_allclose(m2, m1, atol=1e-3)
+    np.testing.assert_allclose(s2, s1, atol=1e-3)
+    with pytest.raises(ValueError, match="candidates"):
+        onnx_pred.predict_force(state, np.zeros(62), np.empty(62), np.empty(62))
+
+
+def test_robot_controller_from_onnx(trained):
+    from vaicam.ecosystem.robot_api import VaicamRobotController
+
+    root, _ = trained
+    api = VaicamRobotController.from_onnx(root / "dma.onnx")
+    api.reset(0.116)
+    pos = np.array([0.45, 0.0, 0.114])
+    w = np.zeros(6)
+    for k in range(60):
+        w[2] = -(8.0 + 0.01 * (k % 3))
+        cmd = api.step(k * 1e-3, pos, np.array([0, 0.2, 0, 0, 0, 0.0]), w, 10.0, pos[:2])
+    assert api.in_contact and np.isfinite(cmd.z_cmd_m)
+    assert abs(cmd.residual_m) <= api.cfg.optimizer.rho_m
+
+
+def test_latency(trained):
+    root, _ = trained
+    us = onnx_latency_us(root / "dma.onnx", K=61, n=200)
+    assert 0.0 < us < 1e6
+
+
+def test_cli_export(trained, tmp_path, capsys):
+    root, _ = trained
+    out = tmp_path / "m.onnx"
+    assert cli_commands.main(["export", "--model", str(root / "model"), "--format", "onnx",
+                              "--out", str(out), "--latency", "5"]) == 0
+    text = capsys.readouterr().out
+    assert "max |diff|" in text and "latency, K=5" in text and out.is_file()
+
+
+def test_errors(trained, tmp_path, monkeypatch, capsys):
+    root, _ = trained
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not an onnx file")
+    with pytest.raises(CheckpointError, match="cannot be loaded"):
+        OnnxForcePredictor(bad)
+    assert cli_commands.main(["export", "--model", str(tmp_path / "nope"), "--out",
+                              str(tmp_path / "x.onnx")]) == 2
+    assert "model folder not found" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if not installed
+    with pytest.raises(MissingExtraError, match=r"pip install 'vaicam\[onnx\]'"):
+        export_onnx(root / "model", tmp_path / "y.onnx")
+    assert cli_commands.main(["export", "--model", str(root / "model"), "--out",
+                              str(tmp_path / "y.onnx")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'onnx' extra" in err

@@ -1,0 +1,313 @@
+"""Fault injection: the spec grammar, each fault's effect and the reaction, the campaign,
+and determinism across runs and worker counts."""
+
+import argparse
+import json
+import math
+
+import numpy as np
+import pytest
+
+from vaicam import cli
+from vaicam.config import default_config, from_dict, override, to_dict
+from vaicam.control.analytic_model import SpringForcePredictor
+from vaicam.control.optimizer import ResidualOptimizer
+from vaicam.control.supervisor import INVARIANTS
+from vaicam.experiments.episode import run_episode
+from vaicam.experiments.faults import (
+    CAMPAIGN,
+    FAULT_KINDS,
+    FaultSpec,
+    FaultSpecError,
+    add_fault_argument,
+    parse_fault,
+    register,
+    run_campaign,
+    run_case,
+)
+from vaicam.experiments.runner import run_tasks
+from vaicam.ma.layouts import DMA
+from vaicam.plant.plant import Plant
+
+NO_VIOLATION = dict.fromkeys(INVARIANTS, 0)
+#: Training config of the campaign's models in these tests: tiny and quick.
+TINY = {"ensemble": {"hidden": [32, 32], "epochs": 2}}
+
+
+# ----------------------------------------------------------------------- grammar
+
+def test_grammar_defaults_and_round_trip():
+    s = parse_fault("dropout:start=2.0,steps=20")
+    assert (s.kind, s.start_s, s.steps) == ("dropout", 2.0, 20)
+    assert parse_fault("spike") == FaultSpec("spike", 1.0, math.inf, 1, {"value": 50.0})
+    d = parse_fault("drift:rate=-10")
+    assert d.steps is None and d.duration_s == 2.0 and d.params == {"rate": -10.0}
+    assert parse_fault("frozen:steps=7").n_steps(0.001) == 7          # steps replaces duration
+    assert parse_fault("surface_drop").n_steps(0.001) is None          # to the end
+    assert parse_fault("nan_force:value=-inf").params["value"] == -math.inf
+    assert parse_fault("ood_speed:speed=0.9").params == {"speed": 0.9}
+    for text in CAMPAIGN[1:]:
+        spec = parse_fault(text)
+        assert str(parse_fault(str(spec))) == str(spec), text   # (NaN != NaN in ==)
+    assert set(FAULT_KINDS) == {parse_fault(t).kind for t in CAMPAIGN[1:]}
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("", "empty"),
+    ("brownout", "unknown fault kind 'brownout'"),
+    ("dropout:steps", "expected key=value"),
+    ("dropout:stepz=3", "unknown key 'stepz'"),
+    ("dropout:steps=three", "must be a number"),
+    ("dropout:steps=2.5", "integer"),
+    ("dropout:steps=0", "integer >= 1"),
+    ("dropout:steps=3,duration=1", "not both"),
+    ("dropout:start=-1", "start"),
+    ("dropout:start=nan", "start"),
+    ("dropout:duration=nan", "duration"),
+    ("spike:value=0", "non-zero"),
+    ("spike:value=inf", "finite"),
+    ("nan_force:value=3", "nan, inf or -inf"),
+    ("ood_speed:speed=2", "(0, 1]"),
+    ("ood_speed:start=1", "unknown key 'start'"),
+    ("surface_drop:drop=0.5", "drop"),
+    ("delay:lag=0", "lag"),
+    ("spike:value=1,value=2", "twice"),
+])
+def test_malformed_specs_are_one_line_errors(text, fragment):
+    with pytest.raises(FaultSpecError) as exc:
+        parse_fault(text)
+    msg = str(exc.value)
+    assert fragment in msg and "\n" not in msg
+
+
+def test_fault_flag_for_subcommands(capsys):
+    p = argparse.ArgumentParser()
+    add_fault_argument(p)
+    args = p.parse_args(["--fault", "spike:value=-200", "--fault", "dropout:steps=3"])
+    assert [f.kind for f in args.fault] == ["spike", "dropout"]
+    assert p.parse_args([]).fault == []
+    with pytest.raises(SystemExit):
+        p.parse_args(["--fault", "nope"])
+    assert "unknown fault kind 'nope'" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------- faults on the DFC
+
+def _cfg(controller="dfc", **episode):
+    e = {"controller": controller, "speed_mps": 0.2, "length_m": 0.3, "force_mean_n": 12.0,
+         "force_amp_n": 3.0, "force_freq_hz": 0.5, **episode}
+    return from_dict({"episode": e})
+
+
+def _run(faults, cfg=None, **kw):
+    return run_episode(cfg or _cfg(), faults=faults, **kw)
+
+
+def _window(res):
+    on = np.flatnonzero(res.columns["fault_active"])
+    return on[0], on[-1] + 1
+
+
+def test_sensor_faults_on_the_dfc_are_held_and_reported_at_onset():
+    base = _run(None)
+    line0 = int(np.flatnonzero(base.columns["phase"] == 2)[0])
+    for spec, kind, held in (("dropout:start=0.5,steps=100", "force_nonfinite", 100),
+                             ("nan_force:start=0.5,value=inf", "force_nonfinite", 1),
+                             ("nan_state:start=0.5,steps=5", "state_nonfinite", 5),
+                             ("spike:start=0.5,value=-200", "force_jump", 1),
+                             ("spike:start=0.5,value=-50,steps=2", "force_jump", 2)):
+        res = _run([spec])
+        m = res.metrics
+        k0, k1 = _window(res)
+        assert k0 == line0 + 500 and k1 - k0 == parse_fault(spec).n_steps(0.001), spec
+        assert m["faults_detected"] == {kind: 1}, spec
+        assert m["sensor_hold_steps"] == held and m["time_to_fallback_ms"] == 0.0, spec
+        assert m["invariant_violations"] == NO_VIOLATION and m["status"] == "completed", spec
+        assert np.isfinite(res.columns["f_z_n"]).all()        # the file stays writable
+        assert res.columns["sensor_hold"][k0:k0 + held].all()
+        # the command is held: z setpoint constant while the reading is rejected
+        zc = res.columns["z_cmd_m"][k0 - 1:k0 + held]
+        assert np.all(zc == zc[0]), spec
+        assert m["rmse_n"] == pytest.approx(base.metrics["rmse_n"], abs=0.1)
+
+
+def test_frozen_sensor_is_detected_then_stops_the_episode_safely():
+    cfg = _cfg()
+    res = _run(["frozen:start=0.5,duration=0.5"], cfg)
+    m = res.metrics
+    stale = cfg.safety.supervisor.stale_steps
+    assert m["faults_detected"]["force_stale"] == 1 and m["faults_detected"]["sensor_timeout"] == 1
+    assert m["time_to_fallback_ms"] == stale - 2   # the pre-fault reading repeats stale-1 times
+    assert m["status"] == "sensor_fault_stop" and res.columns["phase"][-1] == 3
+    assert m["invariant_violations"] == NO_VIOLATION
+    assert res.columns["f_z_true_n"][-1] < 1.0                       # retracted
+
+
+def test_a_real_impact_trips_the_force_limit_even_while_rejected_as_a_jump():
+    # +50 N (62 N read) for 2 periods: rejected as a jump, but a reading above the 60 N
+    # limit confirmed by the next one trips the limit (one period would not: see above)
+    res = _run(["spike:start=0.5,value=50,steps=2"])
+    m = res.metrics
+    assert m["status"] == "force_limit_stop" and m["faults_detected"]["force_limit"] == 1
+    assert m["time_to_fallback_ms"] == 0.0 and m["invariant_violations"] == NO_VIOLATION
+    k0, _ = _window(res)
+    assert res.columns["phase"][k0] == 2 and res.columns["phase"][k0 + 1] == 3
+
+
+def test_surface_drop_is_recovered_without_an_impact_and_the_table_restored():
+    cfg = _cfg()
+    plant = Plant(cfg.plant, seed=0)
+    z0 = float(plant.model.geom_pos[plant.table_geom][2])
+    off = from_dict({"safety": {"supervisor": {"contact_drop_m": 0.0}}}, cfg)  # no recovery
+    hit = _run(["surface_drop:start=0.5"], off, plant=plant).metrics
+    assert float(plant.model.geom_pos[plant.table_geom][2]) == z0   # restored after the run
+    assert hit["max_f_z_n"] > 100.0 and hit["invariant_violations"]["force_limit"] > 0
+    res = _run(["surface_drop:start=0.5"], cfg, plant=plant)
+    m = res.metrics
+    assert m["faults_detected"] == {"contact_lost": 1} and m["contact_recoveries"] == 1
+    assert m["max_f_z_n"] < 20.0 and m["invariant_violations"] == NO_VIOLATION
+    assert 0.0 < m["time_to_fallback_ms"] < 50.0
+    c = res.columns
+    k0, _ = _window(res)
+    assert c["contact_recovery"][k0:].any() and c["in_contact"][-100:].all()  # touches again
+    assert float(plant.model.geom_pos[plant.table_geom][2]) == z0
+
+
+def test_delay_drift_and_out_of_distribution_speed():
+    base = _run(None)
+    d = _run(["delay:start=0.5,duration=0.3"])
+    k0, k1 = _window(d)
+    # the controller's reading lags the nominal one (same noise, same plant until k0)
+    assert np.array_equal(d.columns["f_z_n"][:k0], base.columns["f_z_n"][:k0])
+    assert d.columns["f_z_n"][k0] == base.columns["f_z_n"][k0 - 1]
+    assert d.metrics["faults_detected"] == {} and d.metrics["invariant_violations"] == NO_VIOLATION
+    dr = _run(["drift:start=0.5,duration=1.0,rate=-5"])
+    seg = slice(*_window(dr))
+    bias = dr.columns["f_z_n"][seg] - dr.columns["f_z_true_n"][seg]
+    assert bias[-50:].mean() == pytest.approx(-5.0, abs=0.5)   # reads low: presses harder
+    assert dr.columns["f_z_true_n"][seg][-50:].mean() > base.columns["f_z_true_n"][seg][-50:].mean()
+    fast = _run(["ood_speed:speed=0.8"])
+    assert fast.metrics["speed_mps"] == 0.8
+    assert fast.columns["v_tan_mps"].max() > 0.7
+    with pytest.raises(Exception, match="own line reference"):
+        from vaicam.references import StaticWaypoint
+
+        run_episode(_cfg(), position_ref=StaticWaypoint(0.45, 0.0, 1.0), faults=["ood_speed"])
+
+
+def test_model_faults_fall_back_bumplessly_and_do_nothing_to_the_dfc():
+    cfg = _cfg("vaicam")
+    z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
+
+    def opt():
+        model = SpringForcePredictor(DMA, k_npm=1700.0, z_surface_m=z_surface, spread_n=0.05)
+        return ResidualOptimizer(cfg.optimizer, model)
+
+    nominal = _run(None, cfg, optimizer=opt(), layout=DMA)
+    assert nominal.metrics["fallback_steps"] == 0
+    for spec, kind in (("nan_model:start=0.5,steps=100", "model_nonfinite"),
+                       ("garbage_model:start=0.5,duration=0.3", "model_implausible")):
+        res = _run([spec], cfg, optimizer=opt(), layout=DMA)
+        m, c = res.metrics, res.columns
+        k0, k1 = _window(res)
+        assert m["faults_detected"].get(kind), spec
+        assert m["invariant_violations"] == NO_VIOLATION and m["status"] == "completed"
+        assert m["time_to_fallback_ms"] is not None and m["time_to_fallback_ms"] <= 10.0
+        first = k0 + int(m["time_to_fallback_ms"])
+        assert c["fallback"][first] and c["residual_m"][first] == 0.0
+        # bumpless: the setpoint does not step when the residual is dropped
+        assert abs(c["z_cmd_m"][first] - c["z_cmd_m"][first - 1]) < 2e-4, spec
+        # the model is trusted again only after the hold time once the fault is over
+        # (garbage is sometimes plausible by chance: the hold starts at the last violation)
+        hold = round(cfg.safety.supervisor.trust_hold_s / 0.001)
+        assert c["fallback"][k1:k1 + hold - 10].all(), spec
+        assert not c["fallback"][k1 + hold + 5:].any(), spec
+    dfc = _run(["nan_model:start=0.5,steps=100"])
+    assert dfc.metrics["fallback_steps"] == 0 and dfc.metrics["time_to_fallback_ms"] is None
+
+
+# --------------------------------------------------------------------- campaign
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    """A campaign subset that trains its own (tiny) SMA and DMA models into DIR/models."""
+    out = tmp_path_factory.mktemp("faults")
+    faults = ["none", "dropout:steps=20", "spike:value=200", "nan_model:steps=50",
+              "surface_drop"]
+    result = run_campaign(out, seeds=1, faults=faults, workers=2, progress=False,
+                          cfg=from_dict(TINY))
+    return out, result
+
+
+def test_campaign_writes_cases_and_every_case_survives(campaign):
+    out, result = campaign
+    data = json.loads((out / "faults.json").read_text())
+    assert (out / "models" / "sma" / "model.json").is_file()
+    assert (out / "models" / "dma" / "model.json").is_file()
+    cases = data["cases"]
+    assert len(cases) == 5 * 3
+    keys = {"fault", "controller", "seed", "survived", "invariant_violations", "fallback_steps",
+            "time_to_fallback_ms"}
+    assert all(keys <= set(c) for c in cases)
+    failed = [(c["fault"], c["controller"], c["status"], c["invariant_violations"])
+              for c in cases if not c["survived"]]
+    assert not failed
+    assert data["summary"]["survived"] == data["summary"]["total"] == 15
+    by = {(c["fault"], c["controller"]): c for c in cases}
+    assert by[("none", "vaicam")]["time_to_fallback_ms"] is None
+    assert by[("spike:value=200", "oracle")]["time_to_fallback_ms"] == 0.0
+    assert by[("nan_model:steps=50", "vaicam")]["fallback_steps"] >= 50
+    assert not by[("nan_model:steps=50", "dfc")]["applicable"]
+    md = (out / "faults.md").read_text()
+    assert "15/15 cases survived" in md and "| `surface_drop" in md
+
+
+def test_campaign_cli_reuses_models_and_reports(campaign, capsys, monkeypatch):
+    out, _ = campaign
+    if register not in cli._EXTRA_COMMANDS:
+        monkeypatch.setattr(cli, "_EXTRA_COMMANDS", [*cli._EXTRA_COMMANDS, register])
+    dest = out / "cli"
+    rc = cli.main(["faults", "--out", str(dest), "--sma", str(out / "models" / "sma"),
+                   "--dma", str(out / "models" / "dma"), "--fault", "spike:value=-50",
+                   "--controllers", "dfc,vaicam", "--workers", "1", "--no-progress"])
+    assert rc == 0
+    assert "4/4 cases survived" in capsys.readouterr().out      # baseline + the fault, x2
+    cases = json.loads((dest / "faults.json").read_text())["cases"]
+    spike = "spike:start=1,steps=1,value=-50"        # specs are recorded in full
+    assert [c["fault"] for c in cases] == ["none", "none", spike, spike]
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["faults", "--out", str(dest), "--fault", "spike:value=0"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "non-zero" in err[0]
+    assert cli.main(["faults", "--out", str(dest), "--seeds", "0", "--no-progress"]) == 2
+
+
+def test_same_seed_is_bit_identical_across_runs_and_worker_counts(campaign):
+    out, _ = campaign
+    cfg_d = to_dict(override(default_config(), "episode", speed_mps=0.2, length_m=0.3))
+    models = {"dfc": "", "vaicam": str(out / "models" / "dma")}
+    tasks = []
+    for spec, ctrl in (("none", "dfc"), ("garbage_model:start=0.5,duration=0.2", "vaicam"),
+                       ("spike:start=0.5,value=200", "vaicam")):
+        c = dict(cfg_d, episode=dict(cfg_d["episode"], controller=ctrl, seed=3))
+        tasks.append((spec, ctrl, 3, c, models[ctrl]))
+    one = run_tasks(run_case, tasks, workers=1, progress=False)
+    again = run_tasks(run_case, tasks, workers=1, progress=False)
+    two = run_tasks(run_case, tasks, workers=2, progress=False)
+
+    def strip(cases):
+        return [{k: v for k, v in c.items() if k != "wall_time_s"} for c in cases]
+
+    assert strip(one) == strip(again) == strip(two)
+    assert len({c["columns_sha256"] for c in one}) == 3
+    # and a direct rerun of an episode: every column and metric bit-identical
+    cfg = _cfg()
+    a, b = _run(["spike:start=0.5,value=50"], cfg), _run(["spike:start=0.5,value=50"], cfg)
+    for k, v in a.columns.items():
+        assert np.array_equal(v, b.columns[k]), k
+    drop = ("wall_time_s", "realtime_factor")
+    assert {k: v for k, v in a.metrics.items() if k not in drop} == \
+        {k: v for k, v in b.metrics.items() if k not in drop}
+    other = _run(["spike:start=0.5,value=50"], override(cfg, "episode", seed=1))
+    assert not np.array_equal(other.columns["f_z_n"], a.columns["f_z_n"])
