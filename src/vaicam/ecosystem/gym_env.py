@@ -285,7 +285,8 @@ class ForceTrackingEnv(gym.Env):
         for name, v in zip(FLOAT_COLUMNS, vals, strict=True):
             log[name].append(v)
         for name, v in zip((*BOOL_COLUMNS, *SUPERVISOR_COLUMNS),
-                           (st.in_contact, ctrl.fallback, cmd.tau_limited, ctrl.hold, False),
+                           (st.in_contact, ctrl.fallback, cmd.tau_limited, ctrl.hold,
+                            ctrl.recovering, False),
                            strict=True):
             log[name].append(v)
         log["phase"].append(self._phase)

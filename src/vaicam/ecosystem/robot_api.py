@@ -7,7 +7,7 @@ them, and adds nothing of its own to the control law:
     measured wrench, tip pose/twist ─► ForceTrackingController.step
         (its supervisor vets the reading; approach, DFC x_f, + the residual of the
         ResidualOptimizer / an RL policy if the supervisor trusts it)
-    ─► SafetyLayer.check_state (force limit on the accepted reading, workspace)
+    ─► SafetyLayer.check_state (force limit on the accepted or confirmed reading, workspace)
     ─► Cartesian setpoint (x_ref, y_ref, z_cmd)  ─[Jacobian, M, bias given]─►
         CartesianImpedance.torque ─► SafetyLayer.filter ─► joint torques
 
@@ -263,7 +263,7 @@ class VaicamRobotController:
         f_z = -self.wrench_sign * wrench[2]
         if c.stopped is None:
             z_cmd = ctrl.step(z, zdot, v_tan, f_z, f_ref_n)  # the supervisor vets f_z inside
-            trip = self.safety.check_state(tip_pos_m, ctrl.f_safe_n)
+            trip = self.safety.check_state(tip_pos_m, ctrl.f_limit_n)
             if trip is None and ctrl.stop_reason is not None:
                 trip = ctrl.stop_reason
             if trip is not None:  # latch: retreat along the normal from here, then hold
