@@ -123,7 +123,7 @@ def test_dense_equals_brute_force(mode):
     for trial in range(300):
         alpha, beta = (25.0, 200.0) if trial % 3 == 0 else (rng.uniform(0, 1e5),
                                                               rng.uniform(0, 3000))
-        opt = ResidualOptimizer(OptimizerConfig(alpha=alpha, beta=beta, beta_mode=mode), pred)
+        opt = ResidualOptimizer(OptimizerConfig(alpha=alpha, beta=beta, beta_mode=mode, search="dense"), pred)
         state, x_f, f_ref, r_prev, x_c_prev = realistic_case(rng, pred)
         opt.set_previous(r_prev, x_c_prev)
         r = opt.step(state, x_f, f_ref)
@@ -140,9 +140,9 @@ def test_dense_ties_break_to_the_most_negative_residual():
     n = 61
     values = [10.0] * n                      # two isolated exact minima: 17 and 44
     values[17] = values[44] = 3.0
-    opt = ResidualOptimizer(OptimizerConfig(alpha=0.0, beta=0.0), TablePredictor(values))
+    opt = ResidualOptimizer(OptimizerConfig(alpha=0.0, beta=0.0, search="dense"), TablePredictor(values))
     assert grid_index(opt, opt.step(np.zeros(3), 0.0, 3.0)) == 17
-    opt = ResidualOptimizer(OptimizerConfig(alpha=0.0, beta=0.0), TablePredictor([5.0] * n))
+    opt = ResidualOptimizer(OptimizerConfig(alpha=0.0, beta=0.0, search="dense"), TablePredictor([5.0] * n))
     assert opt.step(np.zeros(3), 0.0, 3.0) == -RHO            # everything ties -> -rho
 
 
@@ -242,7 +242,7 @@ def test_one_nan_candidate_makes_dense_fall_back():
 def test_coarse_to_fine_agrees_with_dense(mode):
     rng = np.random.default_rng(3)
     pred = PerturbedSpring()
-    dense = ResidualOptimizer(OptimizerConfig(beta_mode=mode), pred)
+    dense = ResidualOptimizer(OptimizerConfig(beta_mode=mode, search="dense"), pred)
     ctf = ResidualOptimizer(OptimizerConfig(beta_mode=mode, search="coarse_to_fine"), pred)
     n_cases, within, exact, evals, calls, regret = 2500, 0, 0, 0, 0, 0.0
     for _ in range(n_cases):
@@ -275,7 +275,7 @@ def test_coarse_to_fine_in_closed_loop(mode):
     plant.gamma = 0.8
     model.__dict__.update(plant.__dict__)                # a decent, not perfect, model
     model.k, model.gamma, model.ph = 1.1 * plant.k, 0.9, plant.ph + 1.0
-    dense = ResidualOptimizer(OptimizerConfig(beta_mode=mode), model)
+    dense = ResidualOptimizer(OptimizerConfig(beta_mode=mode, search="dense"), model)
     ctf = ResidualOptimizer(OptimizerConfig(beta_mode=mode, search="coarse_to_fine"), model)
     x_f, f_z, z_buf, m_buf, s_buf = -8.0 / plant.k, 8.0, np.empty(1), np.empty(1), np.empty(1)
     n, within, evals, calls, interior = 2000, 0, 0, 0, 0
@@ -374,7 +374,8 @@ def test_other_grid_sizes(n_points):
     rng = np.random.default_rng(n_points)
     pred = PerturbedSpring()
     for mode in MODES:
-        dense = ResidualOptimizer(OptimizerConfig(grid_points=n_points, beta_mode=mode), pred)
+        dense = ResidualOptimizer(OptimizerConfig(grid_points=n_points, beta_mode=mode,
+                                                  search="dense"), pred)
         ctf = ResidualOptimizer(OptimizerConfig(grid_points=n_points, beta_mode=mode,
                                                 search="coarse_to_fine"), pred)
         assert dense.grid_m[0] == -RHO and dense.grid_m[-1] == RHO

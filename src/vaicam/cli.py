@@ -238,23 +238,16 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--model", type=Path, help="DMA model folder (default: train a small one)")
     b.set_defaults(func=cmd_bench)
 
-    for register in _EXTRA_COMMANDS:
+    # export / render / export-trace: their optional extras are checked when they run.
+    from vaicam.ecosystem.cli_commands import register as _register_ecosystem
+
+    for register in dict.fromkeys([*_EXTRA_COMMANDS, _register_ecosystem]):
         register(sub)
     return p
 
 
 # Further subcommands register themselves here (keeps this file about parsing).
 _EXTRA_COMMANDS: list[Callable] = [_register_faults]
-
-
-def _register_ecosystem(sub) -> None:
-    """export / render / export-trace (their optional extras are checked when they run)."""
-    from vaicam.ecosystem.cli_commands import register
-
-    register(sub)
-
-
-_EXTRA_COMMANDS.append(_register_ecosystem)
 
 
 def _single_threaded_blas():

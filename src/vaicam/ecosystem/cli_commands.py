@@ -100,9 +100,7 @@ def main(argv=None) -> int:
     """
     from vaicam import cli
 
-    if register not in cli._EXTRA_COMMANDS:
-        cli._EXTRA_COMMANDS.append(register)
-    return cli.main(argv)
+    return cli.main(argv)  # vaicam.cli registers these commands itself
 
 
 if __name__ == "__main__":  # pragma: no cover
