@@ -79,18 +79,16 @@ def build_position_reference(cfg: VaicamConfig, motion: str = "line", **kw):
                          e.length_m, e.speed_mps, e.accel_mps2)
 
 
-_IK_CACHE: dict[tuple, np.ndarray] = {}
-
-
 def start_configuration(plant: Plant, x_m: float, y_m: float, z_m: float) -> tuple:
-    """Joint angles with the tip at (x, y, z) pointing down, and the desired rotation."""
+    """Joint angles with the tip at (x, y, z) pointing down, and the desired rotation.
+
+    Solved afresh for every episode (a few ms): an episode must not depend on what
+    ran before it in the same process, or datasets would depend on the worker count.
+    """
     _, rot_down = plant.tip_pose(pm.HOME_Q)
-    key = (plant.cfg, round(x_m, 9), round(y_m, 9), round(z_m, 9))
-    if key not in _IK_CACHE:
-        q_guess = pm.HOME_Q.copy()
-        q_guess[0] = math.atan2(y_m, x_m)
-        _IK_CACHE[key] = solve_tip_ik(plant.model, np.array([x_m, y_m, z_m]), rot_down, q_guess)
-    return _IK_CACHE[key].copy(), rot_down
+    q_guess = pm.HOME_Q.copy()
+    q_guess[0] = math.atan2(y_m, x_m)
+    return solve_tip_ik(plant.model, np.array([x_m, y_m, z_m]), rot_down, q_guess), rot_down
 
 
 def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | None = None,
