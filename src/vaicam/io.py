@@ -18,6 +18,9 @@ from typing import Any
 
 from vaicam.errors import VaicamError
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
 
 @contextlib.contextmanager
 def atomic_path(target: str | Path) -> Iterator[Path]:
@@ -30,6 +33,7 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
         raise VaicamError(f"cannot write to {target.parent}: {exc.strerror}") from None
     os.close(fd)
     tmp_path = Path(tmp)
+    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; results are meant to be shared
     try:
         yield tmp_path
         os.replace(tmp_path, target)
