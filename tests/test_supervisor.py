@@ -135,10 +135,10 @@ def test_input_stats_from_a_checkpoint_and_from_a_fast_predictor():
         InputStats(("a",), (0.0,), (0.0,))
     assert input_stats_of(SpringForcePredictor(DMA)) is None
 
-    class _Fast:  # the normalisation constants of FastEnsemblePredictor
+    class _Fast:  # the public normalisation constants of FastEnsemblePredictor
         layout = DMA
-        _mu_s, _inv_sd_s = np.array([0.1, 0.0, 0.2, 12.0]), np.array([1e6, 1e4, 5.0, 0.2])
-        _mu_a, _inv_sd_a = 0.1, 1.0 / 3e-3
+        input_mean = (0.1, 0.0, 0.2, 12.0, 0.1)
+        input_std = (1e-6, 1e-4, 0.2, 5.0, 3e-3)
 
     st = input_stats_of(_Fast())
     assert st.columns[-1] == "z_cmd_m" and st.std[3] == pytest.approx(5.0)

@@ -141,23 +141,20 @@ def input_stats_of(predictor: Any) -> InputStats | None:
     """The input statistics of a predictor, or None when it has none (analytic models).
 
     Looks for a public ``input_stats`` attribute first (any wrapper may provide
-    one), then for the normalisation constants of
-    :class:`~vaicam.ma.predictor.FastEnsemblePredictor`.
+    one), then for the public normalisation constants ``input_mean`` /
+    ``input_std`` of :class:`~vaicam.ma.predictor.FastEnsemblePredictor`.
     """
     stats = getattr(predictor, "input_stats", None)
     if isinstance(stats, InputStats):
         return stats
     layout = getattr(predictor, "layout", None)
-    try:
-        mu_s = np.asarray(predictor._mu_s, dtype=float)
-        inv_s = np.asarray(predictor._inv_sd_s, dtype=float)
-        mu_a, inv_a = float(predictor._mu_a), float(predictor._inv_sd_a)
-    except (AttributeError, TypeError, ValueError):
-        return None
-    if layout is None:
+    mean, std = getattr(predictor, "input_mean", None), getattr(predictor, "input_std", None)
+    if layout is None or mean is None or std is None:
         return None
     cols = (*layout.state_columns, layout.action_column)
-    return InputStats(cols, (*mu_s.tolist(), mu_a), (*(1.0 / inv_s).tolist(), 1.0 / inv_a))
+    if len(mean) != len(cols) or len(std) != len(cols):
+        return None
+    return InputStats(cols, tuple(float(v) for v in mean), tuple(float(v) for v in std))
 
 
 class Supervisor:

@@ -116,8 +116,6 @@ class FastEnsemblePredictor:
         # Input centring x - mu is done in float64 (z ~ 0.1 m vs sigma_z ~ 1 mm) and
         # cast on store; the 1/sigma scaling is folded into the layer-1 weights.
         self._mu_s, self._mu_a = x_mean[:ns].copy(), float(x_mean[ns])
-        # Not used by the hot path; read by vaicam.control.supervisor.input_stats_of.
-        self._inv_sd_s, self._inv_sd_a = 1.0 / x_std[:ns], float(1.0 / x_std[ns])
         self.input_mean: tuple[float, ...] = tuple(float(v) for v in x_mean)
         self.input_std: tuple[float, ...] = tuple(float(v) for v in x_std)
         self._sc_aug = np.ones(ns + 1, dtype=dt)                       # [s - mu_s, 1]
