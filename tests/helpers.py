@@ -34,3 +34,32 @@ def impedance_loop(pos_des_fn, steps, start=(0.45, 0.0, 0.30), cfg=None):
         safety.filter(tau, tau)
         plant.actuate(tau)
     return xs, lam
+
+
+def simulate_short_dfc(root, flags, settle_s=0.3):
+    """Run ``vaicam simulate --controller dfc`` on a short line with a short settle; returns
+    the output folder (``root/run``)."""
+    import json
+
+    from vaicam import cli
+
+    cfg = root / "config.json"
+    cfg.write_text(json.dumps({"dfc": {"settle_s": settle_s}}))
+    out = root / "run"
+    assert cli.main(["simulate", "--controller", "dfc", *flags, "--config", str(cfg),
+                     "--out", str(out)]) == 0
+    return out
+
+
+def train_tiny_dma(root, epochs=2, max_train_transitions=3000):
+    """A DMA ensemble of the paper's architecture trained for seconds on quick data;
+    returns its model folder (``root/model``)."""
+    from vaicam.config import override
+    from vaicam.data.collect import collect
+    from vaicam.ma.pipeline import train_model
+
+    collect("dma", "quick", root / "data", workers=1, progress=False)
+    cfg = override(default_config(), "ensemble", epochs=epochs,
+                   max_train_transitions=max_train_transitions)
+    train_model(root / "data", "dma", root / "model", cfg=cfg, progress=False)
+    return root / "model"

@@ -9,10 +9,10 @@ import pytest
 pytest.importorskip("mcap", reason="needs the 'mcap' extra: pip install 'vaicam[mcap]'")
 pytest.importorskip("mcap_ros2", reason="needs the 'mcap' extra: pip install 'vaicam[mcap]'")
 
+from helpers import simulate_short_dfc  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 
-from vaicam import cli  # noqa: E402
 from vaicam.data.episodes import read_episode  # noqa: E402
 from vaicam.ecosystem import cli_commands  # noqa: E402
 from vaicam.ecosystem.mcap_trace import (  # noqa: E402
@@ -25,14 +25,9 @@ from vaicam.ecosystem.mcap_trace import (  # noqa: E402
 
 @pytest.fixture(scope="module")
 def episode(tmp_path_factory):
-    root = tmp_path_factory.mktemp("mcap")
-    cfg = root / "config.json"
-    cfg.write_text(json.dumps({"dfc": {"settle_s": 0.3}}))
-    out = root / "run"
-    assert cli.main(["simulate", "--controller", "dfc", "--speed", "0.2", "--length", "0.1",
-                     "--seed", "2", "--no-progress", "--config", str(cfg), "--out",
-                     str(out)]) == 0
-    return out
+    return simulate_short_dfc(tmp_path_factory.mktemp("mcap"),
+                              ["--speed", "0.2", "--length", "0.1", "--seed", "2",
+                               "--no-progress"])
 
 
 def _read(path):

@@ -10,9 +10,9 @@ pytest.importorskip("onnx", reason="needs the 'onnx' extra: pip install 'vaicam[
 pytest.importorskip("onnxscript", reason="needs the 'onnx' extra: pip install 'vaicam[onnx]'")
 
 import torch  # noqa: E402
+from helpers import train_tiny_dma  # noqa: E402
 
 import vaicam  # noqa: E402
-from vaicam.config import default_config, override  # noqa: E402
 from vaicam.ecosystem import cli_commands  # noqa: E402
 from vaicam.ecosystem.onnx_export import (  # noqa: E402
     INPUT_NAME,
@@ -32,13 +32,8 @@ TOL = 1e-5
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    from vaicam.data.collect import collect
-    from vaicam.ma.pipeline import train_model
-
     root = tmp_path_factory.mktemp("onnx")
-    collect("dma", "quick", root / "data", workers=1, progress=False)
-    cfg = override(default_config(), "ensemble", epochs=2, max_train_transitions=3000)
-    train_model(root / "data", "dma", root / "model", cfg=cfg, progress=False)
+    train_tiny_dma(root)
     info = export_onnx(root / "model", root / "dma.onnx")
     return root, info
 

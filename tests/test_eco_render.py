@@ -1,6 +1,5 @@
 """Rollout video of a saved episode (offscreen MuJoCo + force plot)."""
 
-import json
 import os
 import subprocess
 import sys
@@ -12,7 +11,7 @@ pytest.importorskip("imageio", reason="needs the 'video' extra: pip install 'vai
 pytest.importorskip("imageio_ffmpeg",
                     reason="needs the 'video' extra: pip install 'vaicam[video]'")
 
-from vaicam import cli  # noqa: E402
+from helpers import simulate_short_dfc  # noqa: E402
 
 SHORT = ["--speed", "0.2", "--length", "0.1", "--seed", "1", "--no-progress"]
 
@@ -29,13 +28,7 @@ def _vaicam(*args, timeout=240):
 
 @pytest.fixture(scope="module")
 def episode(tmp_path_factory):
-    root = tmp_path_factory.mktemp("render")
-    cfg = root / "config.json"
-    cfg.write_text(json.dumps({"dfc": {"settle_s": 0.3}}))
-    out = root / "run"
-    assert cli.main(["simulate", "--controller", "dfc", *SHORT, "--config", str(cfg),
-                     "--out", str(out)]) == 0
-    return out
+    return simulate_short_dfc(tmp_path_factory.mktemp("render"), SHORT)
 
 
 def _skip_without_gl(res):

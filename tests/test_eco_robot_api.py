@@ -12,9 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import train_tiny_dma
 
 from vaicam import cli
-from vaicam.config import default_config, override, to_dict
+from vaicam.config import to_dict
 from vaicam.ecosystem.robot_api import ExternalResidual, VaicamRobotController
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,14 +48,7 @@ def dfc_run(tmp_path_factory, short_config):
 
 @pytest.fixture(scope="module")
 def dma_model(tmp_path_factory):
-    from vaicam.data.collect import collect
-    from vaicam.ma.pipeline import train_model
-
-    root = tmp_path_factory.mktemp("dma")
-    collect("dma", "quick", root / "data", workers=1, progress=False)
-    cfg = override(default_config(), "ensemble", epochs=2, max_train_transitions=3000)
-    train_model(root / "data", "dma", root / "model", cfg=cfg, progress=False)
-    return root / "model"
+    return train_tiny_dma(tmp_path_factory.mktemp("dma"))
 
 
 def test_replay_dfc_run_reproduces_the_commanded_setpoints(dfc_run):
