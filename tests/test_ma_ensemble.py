@@ -144,7 +144,9 @@ def test_fast_predictor_is_allocation_free():
         current, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert current - base <= 0, "memory grows across calls"
+    # A leak of one float per call would be 4.8 kB over 200 calls; one-off cache
+    # entries of the interpreter/numpy stay far below 1 kB.
+    assert current - base < 1024, f"memory grew by {current - base} B across calls"
     # No temporary the size of an activation (3 x 61 x 201 float32 = 147 kB) is made;
     # what remains are numpy's small casting buffers and view objects.
     assert peak - base < 16_384

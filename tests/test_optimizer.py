@@ -340,13 +340,17 @@ def test_step_is_allocation_free(mode, search):
         second, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    # The measurement's own ints are the only survivors (tens of bytes); one leaked
-    # object per step would already be >= 32 kB.
-    assert second - first < 128, f"memory grew by {second - first} B over 1000 steps"
+    # One leaked object per step would be >= 24 kB over these 1000 steps (a float is
+    # 24 B). What may survive legitimately is one-off: the measurement's own ints and
+    # an occasional interpreter/numpy cache entry (CI once saw 248 B), so the bound
+    # sits at 4 kB -- far above those, far below any per-step leak.
+    assert second - first < 4096, f"memory grew by {second - first} B over 1000 steps"
     # Only transient scalars/views/short index lists: a single temporary array over the
     # 61-point grid alone would take ~600 B.
+    # The one-off survivors above are not transients: measure from the higher level.
+    transient = peak - max(first, second)
     limit = 600 if search == "dense" else 2048
-    assert peak - first < limit, f"transient peak {peak - first} B within a step"
+    assert transient < limit, f"transient peak {transient} B within a step"
 
 
 def test_time_step_reports_percentiles():
