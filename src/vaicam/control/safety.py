@@ -48,6 +48,7 @@ class SafetyLayer:
     def __init__(self, cfg: SafetyConfig):
         self.cfg = cfg
         self.tau_max = np.asarray(cfg.tau_max_nm, dtype=float)
+        self._tau_max_l = self.tau_max.tolist()
         self.rate = cfg.tau_rate_max_nm_per_step
         self.last_tau = np.zeros(7)
         self._lo = np.zeros(7)
@@ -65,9 +66,34 @@ class SafetyLayer:
     def filter(self, tau: np.ndarray, out: np.ndarray) -> np.ndarray:
         """Make ``tau`` safe into ``out`` (may alias ``tau``); updates the counters.
 
-        Hot path: a non-finite entry makes the sum non-finite, so one scalar test
-        covers all joints; clamps use ``out=`` ufuncs on preallocated bounds.
+        Hot path: the usual period (finite, inside the rate window and the limits) is
+        decided on plain floats; a limited or non-finite command takes the numpy
+        path of :meth:`_filter_limited` (the same decisions and values either way).
         """
+        try:
+            t = tau.tolist()
+            last = self.last_tau.tolist()
+            total = 0.0
+            for v in t:
+                total += v
+        except (AttributeError, TypeError):  # not a float array: the generic path
+            return self._filter_limited(tau, out)
+        if math.isfinite(total):
+            r = self.rate
+            for v, lt, m in zip(t, last, self._tau_max_l, strict=True):
+                # v outside [max(lt - r, -m), min(lt + r, m)]
+                if v < lt - r or v > lt + r or v < -m or v > m:
+                    break
+            else:
+                if out is not tau:
+                    out[:] = tau
+                self.last_step_limited = False
+                self.last_tau[:] = out
+                return out
+        return self._filter_limited(tau, out)
+
+    def _filter_limited(self, tau: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """The reference implementation of :meth:`filter` (numpy ufuncs)."""
         c = self.counters
         if not math.isfinite(tau.sum()):
             c.nonfinite_steps += 1
@@ -100,7 +126,7 @@ class SafetyLayer:
             tip_pos_m: (3,) tip position, world frame.
             f_z_n: the normal force to check (the supervisor's ``f_limit_n``).
         """
-        x, y, z = tip_pos_m
+        x, y, z = tip_pos_m.tolist() if isinstance(tip_pos_m, np.ndarray) else tip_pos_m
         if not (math.isfinite(f_z_n) and math.isfinite(x + y + z)):
             self.counters.nonfinite_measurements += 1
             return None  # the controller holds its command; not a stop by itself

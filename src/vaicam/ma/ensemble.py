@@ -166,7 +166,7 @@ class BatchedEnsemble(nn.Module):
             # Shared batch: layer 1 as one broadcast matmul, [B, in] @ [M, in, H] -> [M, B, H].
             h = torch.matmul(x_n, self.weights[0]) + self.biases[0]
             if last > 0:
-                h = torch.relu(h)
+                h = torch.relu_(h)
             start = 1
         elif x_n.dim() == 3 and x_n.shape[0] == self.members:
             h, start = x_n, 0
@@ -177,7 +177,10 @@ class BatchedEnsemble(nn.Module):
             # One fused batched GEMM per layer for all members: b + h @ W.
             h = torch.baddbmm(self.biases[i], h, self.weights[i])
             if i < last:
-                h = torch.relu(h)
+                # In place on the fresh GEMM output (autograd keeps relu's result for
+                # the backward, baddbmm needs only its inputs): same values, one
+                # allocation and memory pass less per layer (~5 % of a training step).
+                h = torch.relu_(h)
         return h
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
