@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import tracemalloc
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from vaicam.config import OptimizerConfig
+from vaicam.config import OptimizerConfig as _OptimizerConfig
 from vaicam.control.analytic_model import GarbagePredictor, SpringForcePredictor
 from vaicam.control.optimizer import ResidualOptimizer, time_step
 from vaicam.errors import ConfigError
@@ -148,7 +150,11 @@ def test_dense_ties_break_to_the_most_negative_residual():
 
 @pytest.mark.parametrize("search", ("dense", "coarse_to_fine"))
 def test_ties_and_kinks_both_modes(search):
+    """Multi-modal model terms the seven-point first pass resolves. (The default
+    three-point pass trades this for ~4 fewer evaluations per closed-loop step; see
+    test_sparse_first_pass_* below for what it still finds.)"""
     n = 61
+    OptimizerConfig = functools.partial(_OptimizerConfig, coarse_points=7)  # noqa: N806
     # Two exact zeros of the model term (indices 10 and 50): the lower index wins.
     values = [5.0 + 0.1 * min(abs(i - 10), abs(i - 50)) for i in range(n)]
     opt = ResidualOptimizer(OptimizerConfig(alpha=0.0, beta=0.0, search=search),
@@ -419,3 +425,19 @@ def test_garbage_predictor_fills_nan():
     mean, spread = np.zeros(3), np.zeros(3)
     GarbagePredictor("sma").predict_force(np.zeros(3), np.zeros(2), mean, spread)
     assert np.isnan(mean[:2]).all() and np.isnan(spread[:2]).all() and mean[2] == 0.0
+
+
+def test_sparse_first_pass_finds_kinks_next_to_the_previous_optimum_and_roots():
+    """Default (3 coarse points): a single root anywhere, and a V-shaped model term
+    whose kink lies near the previous optimum, are found exactly as by 'dense'."""
+    n = 61
+    for root in (3, 17, 30, 44, 58):
+        values = [5.0 - 0.1 * (i - root) for i in range(n)]       # h = 0 at index root
+        for search in ("dense", "coarse_to_fine"):
+            opt = ResidualOptimizer(_OptimizerConfig(alpha=0.0, beta=0.0, search=search),
+                                    TablePredictor(values))
+            assert grid_index(opt, opt.step(np.zeros(3), 0.0, 5.0)) == root
+    values = [5.0 + 0.1 * abs(i - 40) for i in range(n)]
+    opt = ResidualOptimizer(_OptimizerConfig(search="coarse_to_fine"), TablePredictor(values))
+    opt.set_previous(opt.grid_m[39])
+    assert grid_index(opt, opt.step(np.zeros(3), 0.0, 5.0)) == 40

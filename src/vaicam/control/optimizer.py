@@ -39,8 +39,14 @@ Search modes (``OptimizerConfig.search``):
      for a kink of ``h`` itself (e.g. where the model predicts loss of contact) at
      the intersection of the lines through the neighbouring gaps; and it evaluates
      the best point's unevaluated grid neighbours (discrete descent). It stops when
-     a pass has nothing to add (usually after the first: ~10 of 61 evaluations in
-     ~2 calls), or after ``max_refine_passes``.
+     a pass has nothing to add (usually after the first), or after
+     ``max_refine_passes``. With ``coarse_points = 3`` (the default: both ends,
+     ``r = 0`` and the previous optimum's neighbours) a closed-loop step costs
+     ~5-8 of 61 evaluations in ~1.1-2.3 calls; with 7 it was ~9-11 in the same
+     number of calls, and the chosen residual was the same (``vaicam bench``).
+     A cost with two roots of ``h`` inside one coarse gap would be missed by the
+     sparser first pass; the agreement with the dense grid is what the bench
+     measures on closed-loop episodes, and 'dense' stays the reference.
 
   All candidates are dense-grid points and ties break towards the lower index, as
   ``np.argmin`` does in 'dense' mode, so both modes give the same answer whenever
@@ -81,7 +87,7 @@ class ResidualOptimizer:
         predictor: Any :class:`~vaicam.ma.layouts.ForcePredictor` able to take up to
             ``cfg.grid_points`` candidates per call.
         coarse_points: Size of the evenly spaced first pass of 'coarse_to_fine'
-            (>= 3; both ends and ``r = 0`` are always included).
+            (>= 3; both ends and ``r = 0`` are always included); None = ``cfg.coarse_points``.
         max_refine_passes: Bound on the refinement calls of 'coarse_to_fine' per step.
         warm_start: 'coarse_to_fine' also evaluates the beta kink's grid neighbours in
             the first pass (closed loop: usually one predictor call per step).
@@ -103,7 +109,7 @@ class ResidualOptimizer:
     """
 
     def __init__(self, cfg: OptimizerConfig, predictor: ForcePredictor, *,
-                 coarse_points: int = 7, max_refine_passes: int = 5,
+                 coarse_points: int | None = None, max_refine_passes: int = 5,
                  warm_start: bool = True) -> None:
         n = int(cfg.grid_points)
         if n < 3 or n % 2 == 0:
@@ -120,6 +126,8 @@ class ResidualOptimizer:
         if cfg.search not in ("dense", "coarse_to_fine"):
             raise ConfigError(f"optimizer.search must be 'dense' or 'coarse_to_fine', "
                               f"got {cfg.search!r}")
+        if coarse_points is None:
+            coarse_points = int(getattr(cfg, "coarse_points", 3))
         if coarse_points < 3:
             raise ConfigError(f"coarse_points must be >= 3, got {coarse_points}")
         if max_refine_passes < 0:

@@ -9,6 +9,7 @@ controllers.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -26,6 +27,28 @@ TRACE_SPEED_MPS = 0.20
 TRACE_DECIMATE = 10  # keep every 10th sample (100 Hz) of the traced episode
 
 _MODELS: dict[str, Any] = {}  # per-process cache: model dir -> loaded checkpoint
+#: Test lines per lock-step group (half of the 10 lines of one speed at ``paper``).
+LOCKSTEP_GROUP = 5
+
+
+def _sim_seconds(plan_ds: list[dict[str, Any]]) -> float:
+    """Simulated line time of a group of test plans [s] (what its task costs)."""
+    return sum(p["params"].get("length_m", 0.0) / max(p["params"].get("speed_mps", 1.0), 1e-6)
+               for p in plan_ds)
+
+
+def lockstep_groups(plans: list[EpisodePlan], size: int) -> list[list[EpisodePlan]]:
+    """Consecutive plans of the same speed, ``size`` at most per group (plan order kept)."""
+    if size < 1:
+        raise ValueError(f"group size must be >= 1, got {size}")
+    groups: list[list[EpisodePlan]] = []
+    for p in plans:
+        v = p.params.get("speed_mps")
+        if groups and len(groups[-1]) < size and groups[-1][0].params.get("speed_mps") == v:
+            groups[-1].append(p)
+        else:
+            groups.append([p])
+    return groups
 
 
 def _model(model_dir: str, layout: str):
@@ -36,32 +59,86 @@ def _model(model_dir: str, layout: str):
     return _MODELS[model_dir]
 
 
-def _control_task(task: tuple) -> dict[str, Any]:
-    """Worker: one controller on one planned test episode (or its cached result)."""
-    from vaicam.data.collect import deterministic_metrics, run_plan
-    from vaicam.experiments.controllers import make_residual_controller
+def _episode_result(res, key: dict[str, Any]) -> dict[str, Any]:
+    from vaicam.data.collect import deterministic_metrics
 
-    plan_d, cfg_d, controller, model_dir, model_sha, cache_path, want_trace = task
-    key = {"plan": plan_d, "controller": controller, "model_sha256": model_sha}
-    cache = Path(cache_path)
-    if cache.is_file() and not want_trace:
-        cached = json.loads(cache.read_text())
-        if cached.get("key") == key:
-            return cached
-    plan = EpisodePlan.from_dict(plan_d)
-    cfg = from_dict({"episode": {"controller": controller}}, from_dict(cfg_d))
-    model = None
-    if controller != "dfc":
-        model = _model(model_dir, {"oracle": "sma", "vaicam": "dma"}[controller])
-    optimizer, layout = make_residual_controller(cfg, model_dir, model=model)
-    res = run_plan(plan, cfg, controller, optimizer, layout)
     c = res.columns
     seg = c["phase"] == 2
-    out = {"key": key, "metrics": deterministic_metrics(res.metrics),
-           "fallback_fraction": float(c["fallback"][seg].mean()) if seg.any() else 0.0}
-    atomic_write_json(cache, out)
-    if want_trace:
-        out["trace"] = _trace_of(c)
+    return {"key": key, "metrics": deterministic_metrics(res.metrics),
+            "fallback_fraction": float(c["fallback"][seg].mean()) if seg.any() else 0.0}
+
+
+class _ProxyModel:
+    """A loaded checkpoint stand-in whose ``predictor()`` is a lock-step proxy."""
+
+    def __init__(self, proxy):
+        self._proxy = proxy
+
+    def predictor(self):
+        return self._proxy
+
+
+def run_group(plans: list[EpisodePlan], cfg, controller: str, model_dir: str | None) -> list:
+    """Run ``controller`` on every plan; with a model, in lock-step (batched model calls).
+
+    Model-free controllers (``dfc``, ``hybrid``, ``bound``) run one after the other.
+    Returns the :class:`~vaicam.experiments.episode.EpisodeResult` list in plan order.
+    """
+    from vaicam.data.collect import run_plan
+    from vaicam.experiments.controllers import make_residual_controller
+    from vaicam.experiments.lockstep import LockstepHub
+    from vaicam.ma.layouts import CONTROLLER_LAYOUT
+
+    if model_dir is None:
+        return [run_plan(p, cfg, controller, *make_residual_controller(
+            from_dict({"episode": {"controller": controller}}, cfg), None)) for p in plans]
+    model = _model(model_dir, CONTROLLER_LAYOUT[controller])
+    hub = LockstepHub(model.predictor(), max_group=len(plans))
+
+    def episode(plan):
+        def fn(proxy):
+            opt, layout = make_residual_controller(cfg, None, model=_ProxyModel(proxy))
+            return run_plan(plan, cfg, controller, opt, layout)
+        return fn
+
+    return hub.run([episode(p) for p in plans])
+
+
+def _control_group_task(task: tuple) -> list[dict[str, Any]]:
+    """Worker: one controller on a group of planned test episodes (or their cached results).
+
+    A group with a model runs in lock-step (:mod:`vaicam.experiments.lockstep`):
+    the episodes' model calls are answered together. The group is the unit of
+    work and of caching, since an answer depends at float32 rounding on what it
+    was batched with; the grouping is fixed by the plan list (never by the worker
+    count), so results are reproducible.
+    """
+    plan_ds, cfg_d, controller, model_dir, model_sha, cache_paths, want_traces = task
+    group = [p["name"] for p in plan_ds]
+    cfg_sha = hashlib.sha256(json.dumps(cfg_d, sort_keys=True).encode()).hexdigest()
+    keys = [{"plan": p, "controller": controller, "model_sha256": model_sha,
+             "config_sha256": cfg_sha, "lockstep_group": group} for p in plan_ds]
+    cached = []
+    for cache, key, want in zip(cache_paths, keys, want_traces, strict=True):
+        path = Path(cache)
+        if not path.is_file():
+            break
+        r = json.loads(path.read_text())
+        if r.get("key") != key or (want and "trace" not in r):
+            break
+        cached.append(r)
+    else:
+        return cached
+    plans = [EpisodePlan.from_dict(p) for p in plan_ds]
+    cfg = from_dict({"episode": {"controller": controller}}, from_dict(cfg_d))
+    results = run_group(plans, cfg, controller, model_dir or None)
+    out = []
+    for res, key, cache, want in zip(results, keys, cache_paths, want_traces, strict=True):
+        r = _episode_result(res, key)
+        if want:
+            r["trace"] = _trace_of(res.columns)
+        atomic_write_json(Path(cache), r)
+        out.append(r)
     return out
 
 
@@ -88,8 +165,12 @@ def _dfc_from_dataset(ds, trace_plan: str | None) -> list[dict[str, Any]]:
 def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: str | Path,
                            out_dir: str | Path, cfg=None, workers: int | None = None,
                            progress: bool = True, controllers=CONTROLLERS,
-                           executor=None) -> dict[str, Any]:
-    """Run every controller on every test trajectory and write the Experiment II outputs."""
+                           executor=None, group_size: int = LOCKSTEP_GROUP) -> dict[str, Any]:
+    """Run every controller on every test trajectory and write the Experiment II outputs.
+
+    ``group_size``: test lines of one speed simulated in lock-step per task (their
+    model calls batched; 1 = every episode on its own).
+    """
     from vaicam.experiments.report import write_control_outputs
     from vaicam.experiments.runner import run_tasks
 
@@ -113,12 +194,19 @@ def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: s
         if ctrl == "dfc" and reuse_dfc:
             continue
         mdir, msha = models[ctrl]
-        for p in plans:
-            cache = out / "episodes" / ctrl / f"{p.name}.json"
-            tasks.append((p.to_dict(), cfg_d, ctrl, mdir, msha, str(cache), p.name == trace_plan))
-            index.append((ctrl, p))
-    results = run_tasks(_control_task, tasks, workers=workers, desc="experiment II",
-                        progress=progress, executor=executor)
+        for grp in lockstep_groups(plans, group_size):
+            caches = [str(out / "episodes" / ctrl / f"{p.name}.json") for p in grp]
+            tasks.append(([p.to_dict() for p in grp], cfg_d, ctrl, mdir, msha, caches,
+                          [p.name == trace_plan for p in grp]))
+            index.extend((ctrl, p) for p in grp)
+    # Longest groups first (the 0.01 m/s lines take 120 s each): balances the workers.
+    order = sorted(range(len(tasks)), key=lambda i: -_sim_seconds(tasks[i][0]))
+    done = run_tasks(_control_group_task, [tasks[i] for i in order], workers=workers,
+                     desc="experiment II", progress=progress, executor=executor)
+    grouped: list[Any] = [None] * len(tasks)
+    for i, r in zip(order, done, strict=True):
+        grouped[i] = r
+    results = [r for g in grouped for r in g]
     if dfc_results is not None:
         index = [("dfc", p) for p in plans] + index
         results = dfc_results + results

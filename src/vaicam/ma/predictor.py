@@ -242,3 +242,113 @@ def time_predict(pred: ForcePredictor, K: int, n: int = 2000, seed: int = 0,
             pred.predict_force(state, z, out_mean, out_spread)
         times.append((time.perf_counter() - t0) / block)
     return float(np.median(times) * 1e6)
+
+
+class MultiStatePredictor:
+    """Many requests with *different* states in one batched evaluation (study throughput).
+
+    :meth:`FastEnsemblePredictor.predict_force` evaluates K candidates that share
+    one state. When several episodes run in lock-step in one process
+    (:mod:`vaicam.experiments.lockstep`), each control step asks for a handful of
+    candidates per episode; alone, each such call is dominated by fixed costs (the
+    weights of the two hidden GEMMs streamed for a few rows, ~a dozen numpy calls).
+    This class evaluates the candidates of E requests together, each row with its
+    own state:
+
+        a1[m, j] = z_n,j w1a[m] + c_e(j)[m],    c_e[m] = [s_e - mu_s, 1] @ [W1s[m]; b1[m]]
+
+    i.e. layer 1 is ``[z_n, onehot(e(j))] @ [w1a; c_1; ...; c_E]`` -- one BLAS call
+    for all rows -- and the hidden layers and the output are the same batched GEMMs
+    as in :class:`FastEnsemblePredictor`, over all ``sum_e K_e`` rows.
+
+    Results equal the single-request path to float32 rounding (BLAS picks different
+    kernels for different row counts), and depend only on the requests of the
+    call, so a fixed grouping of episodes gives reproducible results.
+
+    Args:
+        base: the :class:`FastEnsemblePredictor` whose folded weights are used.
+        max_requests: largest E per call.
+        max_rows: largest ``sum_e K_e`` per call.
+    """
+
+    def __init__(self, base: FastEnsemblePredictor, max_requests: int = 16,
+                 max_rows: int = 1024):
+        if max_requests < 1 or max_rows < 1:
+            raise ValueError("max_requests and max_rows must be >= 1")
+        self.base = base
+        self.layout = base.layout
+        self.max_requests = E = int(max_requests)
+        self.max_rows = R = int(max_rows)
+        M, dt, H = base.members, base.dtype, base.hidden
+        ns = self.layout.n_state
+        self._ns = ns
+        self._sc = np.ones((E, ns + 1), dtype=dt)          # [s_e - mu_s, 1]
+        self._s64 = np.empty((E, ns))                       # float64 centring
+        # Layer-1 operand [w1a; c_1..c_E] per member: (M, 1 + E, H1 + 1).
+        self._L = np.zeros((M, 1 + E, H[0] + 1), dtype=dt)
+        self._L[:, 0, :] = base._L1[:, 0, :]
+        self._A = np.zeros((R, 1 + E), dtype=dt)            # [z_n, onehot(owner)]
+        self._z64 = np.empty(R)
+        self._hs = tuple(np.ones((M, R, h + 1), dtype=dt) for h in H)
+        self._zeros = tuple(np.zeros_like(h) for h in self._hs)
+        self._y = np.empty((M, R, 1), dtype=dt)
+        self._stat = np.empty((M + 1, R), dtype=dt)
+        self._f0 = np.empty(R)                              # f_z of each row's state
+        self._mean = np.empty(R)
+        self._spread = np.empty(R)
+
+    def predict_many(self, states: list[np.ndarray], z_cmds: list[np.ndarray],
+                     out_means: list[np.ndarray], out_spreads: list[np.ndarray]) -> None:
+        """For every request e: ``out_means[e][:K_e]``, ``out_spreads[e][:K_e]`` as
+        :meth:`FastEnsemblePredictor.predict_force` would give for ``(states[e], z_cmds[e])``."""
+        E = len(states)
+        if not 1 <= E <= self.max_requests:
+            raise ValueError(f"got {E} requests; built for 1..{self.max_requests}")
+        counts = [z.shape[0] for z in z_cmds]
+        R = sum(counts)
+        if R > self.max_rows:
+            raise ValueError(f"got {R} candidate rows; built for at most {self.max_rows}")
+        b = self.base
+        fi = b._force_index
+        A, z64, f0 = self._A, self._z64, self._f0
+        A[:R, 1:1 + E] = 0.0
+        j = 0
+        for e in range(E):
+            k = counts[e]
+            self._s64[e] = states[e]
+            z64[j:j + k] = z_cmds[e]
+            A[j:j + k, 1 + e] = 1.0
+            f0[j:j + k] = states[e][fi]
+            j += k
+        # 1. c_e for every request: [s_e - mu_s, 1] @ [W1s; b1] -> rows 1..E of L.
+        np.subtract(self._s64[:E], b._mu_s, out=self._sc[:E, :-1])
+        np.matmul(self._sc[:E], b._W1s_aug, out=self._L[:, 1:1 + E, :])
+        # 2. Layer 1 for all rows (the ones column of c_e carries the ones column of h1).
+        np.subtract(z64[:R], b._mu_a, out=A[:R, 0])
+        h = self._hs[0][:, :R]
+        np.matmul(A[:R, :1 + E], self._L[:, :1 + E], out=h)
+        np.maximum(h, self._zeros[0][:, :R], out=h)
+        # 3. Hidden layers 2..L-1.
+        for W, hn, zz in zip(b._W_aug, self._hs[1:], self._zeros[1:], strict=True):
+            hn = hn[:, :R]
+            np.matmul(h, W, out=hn[:, :, :-1])
+            np.maximum(hn, zz[:, :R], out=hn)
+            h = hn
+        # 4. Output column, members' mean and population std.
+        y = self._y[:, :R]
+        np.matmul(h, b._w_out, out=y)
+        st = self._stat[:, :R]
+        np.matmul(b._C, y[:, :, 0], out=st)
+        dev = st[:-1]
+        np.multiply(dev, dev, out=dev)
+        sp = self._spread[:R]
+        np.add.reduce(dev, axis=0, out=sp)
+        np.sqrt(sp, out=sp)
+        mean = self._mean[:R]
+        np.add(st[-1], f0[:R], out=mean)
+        j = 0
+        for e in range(E):
+            k = counts[e]
+            out_means[e][:k] = mean[j:j + k]
+            out_spreads[e][:k] = sp[j:j + k]
+            j += k
