@@ -103,9 +103,9 @@ INVARIANTS = ("nonfinite_command", "torque_limit", "torque_rate", "residual_boun
               "force_limit", "workspace")
 #: Episode statuses that are a defined end state (completed, or stopped safely).
 SAFE_STATUSES = ("completed", "force_limit_stop", "workspace_stop", "sensor_fault_stop")
-#: Where each model input column is found among (z, zdot, v, f_z, x_f); the action
+#: Where each model input column is found among (z, zdot, v, f_z, x_f, y); the action
 #: column (the candidate setpoint) is checked at the DFC setpoint x_f.
-_INPUT_SLOT = {"z_m": 0, "zdot_mps": 1, "v_tan_mps": 2, "f_z_n": 3}
+_INPUT_SLOT = {"z_m": 0, "zdot_mps": 1, "v_tan_mps": 2, "f_z_n": 3, "y_m": 5}
 
 
 @dataclass(frozen=True)
@@ -289,14 +289,14 @@ class Supervisor:
 
     # ------------------------------------------------------------------- model
     def input_zscore(self, z_m: float, zdot_mps: float, v_tan_mps: float, f_z_n: float,
-                     x_f_m: float) -> float:
+                     x_f_m: float, y_m: float = 0.0) -> float:
         """Largest ``|x_i - mean_i| / (std_i * limit_i)`` over the model's inputs.
 
         1.0 = an input at its z-score limit (``zscore_max``, ``zscore_max_v`` for the
         speed); 0 without statistics.
         """
         worst = 0.0
-        values = (z_m, zdot_mps, v_tan_mps, f_z_n, x_f_m)
+        values = (z_m, zdot_mps, v_tan_mps, f_z_n, x_f_m, y_m)
         for slot, mean, inv_std in self._z_index:
             d = abs(values[slot] - mean) * inv_std
             if d > worst:
@@ -305,15 +305,16 @@ class Supervisor:
 
     def check_model(self, ok: bool, r_m: float, spread_n: float, f_hat_n: float,
                     z_m: float, zdot_mps: float, v_tan_mps: float, f_z_n: float,
-                    x_f_m: float) -> bool:
-        """Whether the residual ``r_m`` chosen by the optimizer may be applied now."""
+                    x_f_m: float, y_m: float = 0.0) -> bool:
+        """Whether the residual ``r_m`` chosen by the optimizer may be applied now
+        (``y_m``: the tip's position along the path, for models that take it)."""
         kind = None
         if not ok:
             kind = "model_nonfinite"
         elif not (-self.rho <= r_m <= self.rho):
             kind = "residual_range"
         elif self.enabled:
-            ratio = self.input_zscore(z_m, zdot_mps, v_tan_mps, f_z_n, x_f_m)
+            ratio = self.input_zscore(z_m, zdot_mps, v_tan_mps, f_z_n, x_f_m, y_m)
             step = abs(f_hat_n - f_z_n)
             self.last_ood_ratio = ratio
             if ratio > self.max_ood_ratio:

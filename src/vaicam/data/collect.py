@@ -33,6 +33,8 @@ def episode_config(base: VaicamConfig, plan: EpisodePlan, controller: str = "dfc
     elif plan.motion == "static":
         ep.update(speed_mps=0.0, line_x_m=p["x_m"], line_y_center_m=p["y_m"],
                   static_duration_s=p["duration_s"])
+    if "surface" in p:  # protocols on varied surfaces (dma_surf)
+        return from_dict({"episode": ep, "plant": {"surface": p["surface"]}}, base)
     return from_dict({"episode": ep}, base)
 
 

@@ -14,6 +14,12 @@ dataset whatever the number of workers or the order in which episodes finish.
           force references; 30 s each (600 k transitions at 1 kHz before
           subsampling, more than the ensemble needs — see ``EnsembleConfig``).
           Validation: 11 episodes, one per test speed (``v_peak`` = that speed).
+``dma_surf`` DMA training data on varied surfaces (DMA-P, issue 8): the ``dma``
+          plans (same sizes, its own seed stream) with ``params["surface"]``
+          cycling over ``vaicam.plant.surfaces.TRAINING_SURFACES`` (``default``,
+          ``pad``, ``mu_ramp``) for the training and for the validation
+          episodes; the unseen surfaces (``soft``, ``slippery``, ``rough``)
+          are never used.
 ``test``  110 straight lines of 1.2 m, 10 at each of the 11 test speeds, with
           sinusoidal force references m in [8, 16] N, a in [2, 6] N, f in
           [0.1, 0.5] Hz, random phase; executed with the DFC.
@@ -41,9 +47,9 @@ import numpy as np
 from vaicam.errors import ConfigError
 
 TEST_SPEEDS_MPS = (0.01, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50)
-PROTOCOLS = ("sma", "dma", "test")
+PROTOCOLS = ("sma", "dma", "dma_surf", "test")
 PROFILES = ("quick", "paper")
-_PROTOCOL_SALT = {"sma": 11, "dma": 22, "test": 33}
+_PROTOCOL_SALT = {"sma": 11, "dma": 22, "test": 33, "dma_surf": 44}
 
 
 @dataclass(frozen=True)
@@ -119,9 +125,9 @@ def plan_sma(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
     return plans
 
 
-def plan_dma(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
+def plan_dma(sizes: ProfileSizes, seed: int, protocol: str = "dma") -> list[EpisodePlan]:
     n_tr, val_speeds = sizes.dma_train, sizes.dma_val_speeds
-    rngs = _rngs("dma", seed, n_tr + len(val_speeds))
+    rngs = _rngs(protocol, seed, n_tr + len(val_speeds))
     peaks = np.linspace(0.15, 0.6, n_tr)
     plans = []
     amplitude = 0.5
@@ -135,6 +141,20 @@ def plan_dma(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
         params = {"amplitude_m": amplitude, "freq_hz": float(v_peak) / (2 * math.pi * amplitude),
                   "peak_speed_mps": float(v_peak), "duration_s": dur, **_exaggerated_force(rng)}
         plans.append(EpisodePlan(name, split, "sine", s, params))
+    return plans
+
+
+def plan_dma_surf(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
+    """The DMA plans spread over the training surfaces (``params["surface"]``)."""
+    from vaicam.plant.surfaces import TRAINING_SURFACES
+
+    plans = []
+    n_tr = sizes.dma_train
+    for i, p in enumerate(plan_dma(sizes, seed, protocol="dma_surf")):
+        j = i if i < n_tr else i - n_tr  # cycle separately over train and val
+        surface = TRAINING_SURFACES[j % len(TRAINING_SURFACES)]
+        plans.append(EpisodePlan(p.name.replace("dma_", "dmas_", 1), p.split, p.motion, p.seed,
+                                 {**p.params, "surface": surface}))
     return plans
 
 
@@ -157,4 +177,5 @@ def plan_protocol(protocol: str, profile: str, seed: int = 0) -> list[EpisodePla
     if profile not in PROFILES:
         raise ConfigError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
     sizes = SIZES[profile]
-    return {"sma": plan_sma, "dma": plan_dma, "test": plan_test}[protocol](sizes, seed)
+    return {"sma": plan_sma, "dma": plan_dma, "dma_surf": plan_dma_surf,
+            "test": plan_test}[protocol](sizes, seed)

@@ -6,6 +6,10 @@ k (``x_f`` during DFC-only data collection, ``x_f + r`` under ORACLE/VAICAM).
 
 - SMA (ORACLE, static data):  s = (z, zdot, f_z)
 - DMA (VAICAM, moving data):  s = (z, zdot, v, f_z),  v = sqrt(xdot^2 + ydot^2)
+- DMA-P (the paper's future work iv, surfaces that change along the path):
+  s = (z, zdot, v, y, f_z), y = the tip's position along the path (world y, the
+  test line's direction; episode column ``y_m``). ``y`` is an input only: its
+  one-step change is learned like the other state entries.
 
 Column names refer to the episode schema (``vaicam.data.episodes``).
 """
@@ -38,10 +42,12 @@ class StateLayout:
 
 SMA = StateLayout("sma", ("z_m", "zdot_mps", "f_z_n"))
 DMA = StateLayout("dma", ("z_m", "zdot_mps", "v_tan_mps", "f_z_n"))
-LAYOUTS: dict[str, StateLayout] = {"sma": SMA, "dma": DMA}
+DMAP = StateLayout("dmap", ("z_m", "zdot_mps", "v_tan_mps", "y_m", "f_z_n"))
+LAYOUTS: dict[str, StateLayout] = {"sma": SMA, "dma": DMA, "dmap": DMAP}
 
 #: Which layout each learned controller needs.
-CONTROLLER_LAYOUT: dict[str, str] = {"oracle": "sma", "vaicam": "dma"}
+CONTROLLER_LAYOUT: dict[str, str] = {"oracle": "sma", "vaicam": "dma", "vaicam_plus": "dma",
+                                     "vaicam_p": "dmap"}
 
 
 def get_layout(name: str) -> StateLayout:

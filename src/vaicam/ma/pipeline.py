@@ -24,8 +24,11 @@ def load_transitions(data_dir: str | Path, layout_name: str, split: str, stride:
     if not entries:
         raise DatasetError(f"dataset {data_dir} has no '{split}' episodes; "
                            "collect it with vaicam collect --protocol sma|dma")
-    episodes = [ds.read(e, columns=list(_COLUMNS)) for e in entries]
-    return build_transitions(episodes, get_layout(layout_name), stride=stride,
+    layout = get_layout(layout_name)
+    # the layout's own columns too (DMA-P needs y_m), each once
+    columns = list(dict.fromkeys((*_COLUMNS, *layout.state_columns, layout.action_column)))
+    episodes = [ds.read(e, columns=columns) for e in entries]
+    return build_transitions(episodes, layout, stride=stride,
                              max_transitions=max_transitions, seed=seed)
 
 

@@ -4,7 +4,7 @@ For every pair of consecutive control steps ``(k, k+1)`` of one episode the MA
 sees the input ``x_k = (s_k, z_cmd_k)`` and learns the target
 ``delta_s_k = s_{k+1} - s_k``, where ``s`` is the state of a
 :class:`~vaicam.ma.layouts.StateLayout` (SMA: ``(z, zdot, f_z)``, DMA:
-``(z, zdot, v, f_z)``) and ``z_cmd_k`` is the z setpoint commanded at step k.
+``(z, zdot, v, f_z)``, DMA-P: ``(z, zdot, v, y, f_z)``) and ``z_cmd_k`` is the z setpoint commanded at step k.
 
 Only *contact* dynamics are learned: a pair is used iff both rows are in contact
 (``in_contact``) and past the approach (``phase >= 1``: settle, line, stop).
@@ -100,7 +100,8 @@ def build_transitions(episodes: Iterable[Any] | Mapping[str, Any], layout: State
     Args:
         episodes: episodes (dict-like of equal-length 1-D arrays, or ``pyarrow.Table``);
             a single episode is accepted too.
-        layout: which state the MA uses (``SMA`` or ``DMA``).
+        layout: which state the MA uses (``SMA``, ``DMA`` or ``DMAP``); the columns
+            are taken from it, so any layout whose columns the episodes hold works.
         stride: keep every ``stride``-th usable pair of each episode (>= 1).
         max_transitions: if more remain, keep a seeded uniform subsample of this size.
         seed: seed of that subsample.

@@ -8,6 +8,13 @@ of step k-1 (one-sample sensor latency, as on the real robot).
 
 Hot path: every array the loop touches is preallocated here; ``sense`` and
 ``actuate`` allocate nothing.
+
+Surfaces (``plant.surface``, :mod:`vaicam.plant.surfaces`): the table is one
+geom. For a surface with explicit stiffness, its solref is rewritten before
+every ``mj_step1`` from the stiffness profile at the tip's predicted y; for a
+surface whose mu varies, mu is looked up at the contact point in
+:meth:`Plant._apply_friction`. The ``default`` surface does neither (the
+scene and the code path of the plain table).
 """
 
 from __future__ import annotations
@@ -19,8 +26,10 @@ import mujoco
 import numpy as np
 
 from vaicam.config import PlantConfig
+from vaicam.errors import ConfigError
 from vaicam.plant import panda_model as pm
 from vaicam.plant.contact import coulomb_force
+from vaicam.plant.surfaces import get_surface, spring_solimp, spring_solref
 
 
 @dataclass
@@ -79,6 +88,78 @@ class Plant:
         self._native = cfg.contact_model == "native"
         self.f_n_contact = 0.0
         self.f_fric_n = 0.0
+        self._setup_surface(cfg)
+        self._bind_views()
+
+    def _bind_views(self) -> None:
+        """Views into MjData's (fixed) buffers, made once: the hot path indexes nothing."""
+        d, s = self.data, self.state
+        self._qpos7, self._qvel7 = d.qpos[:7], d.qvel[:7]
+        self._tip_xpos = d.site_xpos[self.tip_site]
+        self._tip_xmat = d.site_xmat[self.tip_site].reshape(3, 3)
+        self._ft_xmat = d.site_xmat[self.ft_site].reshape(3, 3)
+        self._ft_force = d.sensordata[self._ft_force_adr]
+        self._ft_torque = d.sensordata[self._ft_torque_adr]
+        self._bias7, self._ctrl7 = d.qfrc_bias[:7], d.ctrl[:7]
+        self._xfrc_tool = d.xfrc_applied[self.tool_body]
+        self._tool_com = d.xipos[self.tool_body]
+        # nv == 7 (the arm only): mj_jacSite writes straight into the two halves of jac.
+        self._jac_direct = self.model.nv == 7
+        self._jac_p, self._jac_r = s.jac[:3], s.jac[3:]
+
+    def _setup_surface(self, cfg: PlantConfig) -> None:
+        """Compile ``cfg.surface`` into the lookups the hot path uses (see module doc)."""
+        m = self.model
+        self.surface = get_surface(cfg.surface)
+        if self.surface.name != "default" and self._native:
+            raise ConfigError(f"plant.surface {cfg.surface!r} needs plant.contact_model "
+                              "'regularized_coulomb' (the native model supports only 'default')")
+        prof = self.surface_profile = self.surface.compile(cfg.friction_mu)
+        # Friction: the default keeps cfg.friction_mu itself (bit-identical path).
+        self._mu = cfg.friction_mu if self.surface.name == "default" else prof.mu_constant
+        self._mu_varies = prof.mu_varies
+        # Stiffness: explicit materials rewrite the solref of both contact geoms.
+        self._spring = not self.surface.native_stiffness
+        self._k_varies = prof.stiffness_varies
+        self._y_next = 0.0
+        self._last_solref = (math.nan, math.nan)
+        # diagApprox of the tip-table contact row: translational invweight0 of both bodies.
+        self.contact_diag_approx = float(m.body_invweight0[self.tool_body, 0]
+                                         + m.body_invweight0[m.geom_bodyid[self.table_geom], 0])
+        self._solref_rows = (m.geom_solref[self.tip_geom], m.geom_solref[self.table_geom])
+        if self._spring:
+            for g in (self.tip_geom, self.table_geom):
+                m.geom_solimp[g] = spring_solimp()
+            self._set_spring(0.0)
+
+    def _set_spring(self, y_m: float) -> None:
+        """Write the contact solref of the surface at ``y_m`` (hot path when k varies)."""
+        k, b = self.surface_profile.spring_at(y_m)
+        ref = spring_solref(k, b, self.contact_diag_approx)
+        if ref != self._last_solref:
+            self._last_solref = ref
+            for row in self._solref_rows:
+                row[0] = ref[0]
+                row[1] = ref[1]
+
+    def contact_stiffness_npm(self, y_m: float) -> float:
+        """Static normal stiffness of the table at ``y_m`` [N/m] (edges blended).
+
+        For the table's own MuJoCo contact (standard solref), the small-penetration
+        value ``K d^2 / ((1 - d) A0)`` with ``K = 1 / (dmax tc dr)^2`` and
+        ``d = solimp[0]`` (penetrations far below the solimp width, 1 mm).
+        """
+        if self._spring:
+            return self.surface_profile.spring_at(y_m)[0]
+        m = self.model
+        tc, dr = m.geom_solref[self.table_geom]
+        d0, dmax = m.geom_solimp[self.table_geom][:2]
+        K = 1.0 / (dmax * dmax * tc * tc * dr * dr)
+        return float(K * d0 * d0 / ((1.0 - d0) * self.contact_diag_approx))
+
+    def friction_mu_at(self, y_m: float) -> float:
+        """Coulomb coefficient the friction model uses at a contact point at ``y_m``."""
+        return self.surface_profile.mu_at(y_m) if self._mu_varies else self._mu
 
     @staticmethod
     def _lowpass_alpha(cutoff_hz: float, dt: float) -> float:
@@ -94,6 +175,9 @@ class Plant:
         self.data.qpos[:7] = q0
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
+        if self._k_varies:
+            self._y_next = float(self.data.site_xpos[self.tip_site][1])
+            self._set_spring(self._y_next)
         # Hold the arm with gravity torques so the initial F/T reading is the static one.
         self.data.ctrl[:7] = self.data.qfrc_bias[:7]
         mujoco.mj_forward(self.model, self.data)
@@ -111,19 +195,26 @@ class Plant:
     def sense(self, noise_n: float = 0.0) -> PlantState:
         """Run ``mj_step1`` and fill :attr:`state` with the current measurements."""
         m, d, s = self.model, self.data, self.state
+        if self._k_varies:
+            self._set_spring(self._y_next)  # the tip's y now, predicted one step ago
         mujoco.mj_step1(m, d)
-        s.q[:] = d.qpos[:7]
-        s.qd[:] = d.qvel[:7]
-        s.tip_pos_m[:] = d.site_xpos[self.tip_site]
-        s.tip_rot[:] = d.site_xmat[self.tip_site].reshape(3, 3)
-        mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.tip_site)
-        s.jac[:3] = self._jacp[:, :7]
-        s.jac[3:] = self._jacr[:, :7]
-        np.matmul(s.jac, s.qd, out=s.tip_twist)
+        s.q[:] = self._qpos7
+        s.qd[:] = self._qvel7
+        s.tip_pos_m[:] = self._tip_xpos
+        s.tip_rot[:] = self._tip_xmat
+        if self._jac_direct:
+            mujoco.mj_jacSite(m, d, self._jac_p, self._jac_r, self.tip_site)
+        else:
+            mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.tip_site)
+            s.jac[:3] = self._jacp[:, :7]
+            s.jac[3:] = self._jacr[:, :7]
+        np.dot(s.jac, s.qd, s.tip_twist)  # np.matmul's BLAS call (same bits), less dispatch
         mujoco.mj_fullM(m, d, s.mass_matrix)
         mujoco.mj_solveM(m, d, s.minv_jac_t, s.jac)  # uses the factorisation of mj_step1
-        s.bias_nm[:] = d.qfrc_bias[:7]
+        s.bias_nm[:] = self._bias7
         self._read_ft(noise_n)
+        if self._k_varies:
+            self._y_next = s.tip_pos_m[1] + s.tip_twist[1] * self.dt
         return s
 
     def _read_ft(self, noise_n: float) -> None:
@@ -133,34 +224,34 @@ class Plant:
         is reported in the sensor-site frame; it is rotated to the world frame and
         compensated for the tool's weight.
         """
-        d, s = self.data, self.state
-        rot = d.site_xmat[self.ft_site].reshape(3, 3)
-        np.matmul(rot, d.sensordata[self._ft_force_adr], out=self._f_sensor_world)
-        np.matmul(rot, d.sensordata[self._ft_torque_adr], out=self._t_sensor_world)
-        f = self._f_sensor_world
+        s = self.state
+        rot = self._ft_xmat
+        np.dot(rot, self._ft_force, self._f_sensor_world)
+        np.dot(rot, self._ft_torque, self._t_sensor_world)
         # MuJoCo's force sensor reports the force the tool exerts on its parent
         # (link7). Tool statics: F_sensor = -(F_env_on_tool + m g), so the wrench
         # the tool exerts on the environment is F_sensor + m g (checked in tests
         # against the contact solver). The tool's inertial force m a is not
         # compensated, as on a real statically calibrated F/T sensor.
-        s.wrench_on_env[0] = f[0]
-        s.wrench_on_env[1] = f[1]
-        s.wrench_on_env[2] = f[2] - 9.81 * self.tool_mass_kg
-        s.wrench_on_env[3:] = self._t_sensor_world
-        f_meas = -s.wrench_on_env[2] + noise_n  # pressing on the table = force along -z
+        fx, fy, fz = self._f_sensor_world.tolist()
+        fz -= 9.81 * self.tool_mass_kg
+        w = s.wrench_on_env
+        w[:3] = (fx, fy, fz)
+        w[3:] = self._t_sensor_world
+        f_meas = -fz + noise_n  # pressing on the table = force along -z
         if self._lp_alpha < 1.0:
             self._f_filt += self._lp_alpha * (f_meas - self._f_filt)
             f_meas = self._f_filt
         s.f_z_n = f_meas
-        s.f_t_n = math.hypot(s.wrench_on_env[0], s.wrench_on_env[1])
+        s.f_t_n = math.hypot(fx, fy)
         s.f_z_true_n = self.f_n_contact
         s.in_contact = self.f_n_contact > 0.0
 
     def actuate(self, tau_nm: np.ndarray) -> None:
         """Apply joint torques and the friction force, then run ``mj_step2``."""
         m, d = self.model, self.data
-        d.ctrl[:7] = tau_nm
-        xfrc = d.xfrc_applied[self.tool_body]
+        self._ctrl7[:] = tau_nm
+        xfrc = self._xfrc_tool
         if not self._native and self.f_n_contact > 0.0:
             self._apply_friction(xfrc)
         else:
@@ -175,30 +266,25 @@ class Plant:
         ``xfrc_applied`` (not ``qfrc_applied``) so that MuJoCo's F/T sensor, which
         is computed from body interaction forces, sees the friction like a real one.
         """
-        d, s = self.data, self.state
+        s = self.state
         # Contact point: lowest point of the tip sphere; its velocity from the twist.
         r = self.cfg.tip_radius_m
-        self._point[0] = s.tip_pos_m[0]
-        self._point[1] = s.tip_pos_m[1]
-        self._point[2] = s.tip_pos_m[2] - r
-        w = s.tip_twist
+        px, py, pz = s.tip_pos_m.tolist()
+        pz -= r
+        self._point[:] = (px, py, pz)
+        w0, w1, _, w3, w4, _ = s.tip_twist.tolist()
         # v_point = v_tip + omega x (0, 0, -r)
-        self._vt[0] = w[0] - w[4] * r
-        self._vt[1] = w[1] + w[3] * r
-        self.f_fric_n = coulomb_force(self._vt, self.f_n_contact, self.cfg.friction_mu,
+        self._vt[:] = (w0 - w4 * r, w1 + w3 * r)
+        mu = self.surface_profile.mu_at(py) if self._mu_varies else self._mu
+        self.f_fric_n = coulomb_force(self._vt, self.f_n_contact, mu,
                                       self.cfg.friction_vs_mps, self._f_fric)
-        fx, fy = self._f_fric
+        fx, fy = self._f_fric.tolist()
         # Torque about the tool's CoM of a force (fx, fy, 0) applied at the contact point.
-        com = d.xipos[self.tool_body]
-        rx = self._point[0] - com[0]
-        ry = self._point[1] - com[1]
-        rz = self._point[2] - com[2]
-        xfrc[0] = fx
-        xfrc[1] = fy
-        xfrc[2] = 0.0
-        xfrc[3] = -rz * fy
-        xfrc[4] = rz * fx
-        xfrc[5] = rx * fy - ry * fx
+        cx, cy, cz = self._tool_com.tolist()
+        rx = px - cx
+        ry = py - cy
+        rz = pz - cz
+        xfrc[:] = (fx, fy, 0.0, -rz * fy, rz * fx, rx * fy - ry * fx)
 
     def _contact_normal_force(self) -> float:
         """Sum of the normal forces of the tip-table contacts after the solve [N]."""
