@@ -12,11 +12,22 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from vaicam import __version__
-from vaicam.errors import VaicamError
+from vaicam.errors import ConfigError, VaicamError
 from vaicam.experiments.faults import add_fault_argument
 from vaicam.experiments.faults import register as _register_faults
+from vaicam.experiments.tune_hybrid import register as _register_tune_hybrid
 
-CONTROLLERS = ("dfc", "oracle", "vaicam")
+
+def _controller_choices() -> tuple[str, ...]:
+    import dataclasses
+
+    from vaicam.config import EpisodeConfig
+
+    field = next(f for f in dataclasses.fields(EpisodeConfig) if f.name == "controller")
+    return tuple(field.metadata["choices"])
+
+
+CONTROLLERS = _controller_choices()  # one list: EpisodeConfig.controller's choices
 
 
 class _Parser(argparse.ArgumentParser):
@@ -28,7 +39,10 @@ class _Parser(argparse.ArgumentParser):
 
 def _add_episode_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("episode (defaults: the built-in config or --config)")
-    g.add_argument("--controller", choices=CONTROLLERS, help="dfc | oracle (SMA) | vaicam (DMA)")
+    g.add_argument("--controller", choices=CONTROLLERS,
+                   help="dfc | oracle (SMA) | vaicam (DMA) | vaicam_plus (DMA, VAICAM+) | "
+                        "vaicam_p (DMA-P) | bound (perfect model, no --model) | "
+                        "hybrid (force-impedance baseline)")
     g.add_argument("--model", type=Path, help="model folder from 'vaicam train' (oracle/vaicam)")
     g.add_argument("--speed", type=float, help="tangential speed [m/s]; 0 = static waypoint")
     g.add_argument("--length", type=float, help="line length [m] (<= 1.2 at x = 0.45 m)")
@@ -138,6 +152,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     from vaicam.io import ensure_writable_dir
 
+    if args.which == "extensions":
+        return cmd_extensions(args)
+    missing = [f"--{k}" for k in ("sma", "dma", "test") if getattr(args, k) is None]
+    if missing:
+        raise ConfigError(f"experiment {args.which} needs {' '.join(missing)} "
+                          "(model and dataset folders, e.g. from 'vaicam reproduce')")
     ensure_writable_dir(args.out)
     if args.which == "ma":
         from vaicam.experiments.experiment_ma import run_experiment_ma
@@ -158,12 +178,33 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_extensions(args: argparse.Namespace) -> int:
+    from vaicam.experiments.experiment_ext import (
+        EXT_CONTROLLERS,
+        extensions_table_markdown,
+        run_experiment_extensions,
+    )
+    from vaicam.io import ensure_writable_dir
+
+    ensure_writable_dir(args.out)
+    models = {k: v for k, v in (("sma", args.sma), ("dma", args.dma)) if v is not None}
+    ctrls = tuple(args.controllers.split(",")) if args.controllers else EXT_CONTROLLERS
+    ext = run_experiment_extensions(args.profile, args.out, cfg=resolve_config(args),
+                                    models=models, workers=_positive_workers(args),
+                                    progress=not args.no_progress, executor=_executor(args),
+                                    controllers=ctrls)
+    print(extensions_table_markdown(ext))
+    print(f"-> {args.out}")
+    return 0
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from vaicam.experiments.reproduce import reproduce
 
     cfg = resolve_config(args)
     reproduce(args.profile, args.out, seed=args.seed_dataset, workers=_positive_workers(args),
-              fresh=args.fresh, cfg=cfg, progress=not args.no_progress, executor=_executor(args))
+              fresh=args.fresh, cfg=cfg, progress=not args.no_progress, executor=_executor(args),
+              extensions=args.extensions)
     print(f"report: {Path(args.out) / 'report.md'}")
     return 0
 
@@ -196,7 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     c = sub.add_parser("collect", help="collect a dataset with the base controller (DFC)")
-    c.add_argument("--protocol", choices=("sma", "dma", "test"), required=True)
+    c.add_argument("--protocol", choices=("sma", "dma", "dma_surf", "test"), required=True)
     c.add_argument("--profile", choices=("quick", "paper"), default="paper")
     c.add_argument("--out", type=Path, required=True, help="dataset folder")
     c.add_argument("--seed", dest="seed_dataset", type=int, default=0, help="protocol seed")
@@ -206,8 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train the model-approximator ensemble on a dataset")
     t.add_argument("--data", type=Path, required=True, help="dataset folder from vaicam collect")
-    t.add_argument("--state", choices=("sma", "dma"), required=True,
-                   help="state layout: sma = (z, zdot, f_z), dma = (z, zdot, v, f_z)")
+    t.add_argument("--state", choices=("sma", "dma", "dmap"), required=True,
+                   help="state layout: sma = (z, zdot, f_z), dma = (z, zdot, v, f_z), "
+                        "dmap = (z, zdot, v, y, f_z)")
     t.add_argument("--out", type=Path, required=True, help="model folder")
     t.add_argument("--epochs", type=int, help="override ensemble.epochs")
     t.add_argument("--seed", dest="seed_model", type=int, default=0)
@@ -215,12 +257,21 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=cmd_train)
 
-    e = sub.add_parser("experiment", help="Experiment I (ma) or II (control)")
-    e.add_argument("which", choices=("ma", "control"))
-    e.add_argument("--sma", type=Path, required=True, help="SMA model folder")
-    e.add_argument("--dma", type=Path, required=True, help="DMA model folder")
-    e.add_argument("--test", type=Path, required=True, help="test dataset folder")
+    e = sub.add_parser("experiment", help="Experiment I (ma), II (control) or III (extensions)",
+                       description="ma / control need --sma --dma --test; extensions "
+                       "(bound, hybrid, VAICAM+, DMA-P, unseen and variable surfaces) "
+                       "collects and trains what it needs under OUT unless --sma/--dma "
+                       "are given")
+    e.add_argument("which", choices=("ma", "control", "extensions"))
+    e.add_argument("--sma", type=Path, help="SMA model folder")
+    e.add_argument("--dma", type=Path, help="DMA model folder")
+    e.add_argument("--test", type=Path, help="test dataset folder (ma, control)")
     e.add_argument("--out", type=Path, required=True)
+    e.add_argument("--profile", choices=("quick", "paper"), default="quick",
+                   help="extensions: size of the study (default quick)")
+    e.add_argument("--controllers", default=None,
+                   help="extensions: comma-separated subset (default: all)")
+    e.add_argument("--config", type=Path, help="JSON config applied to every episode")
     _workers_flag(e)
     e.set_defaults(func=cmd_experiment)
 
@@ -230,6 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fresh", action="store_true", help="delete OUT and start over")
     r.add_argument("--seed", dest="seed_dataset", type=int, default=0)
     r.add_argument("--config", type=Path, help="JSON config applied to every stage")
+    r.add_argument("--extensions", action="store_true",
+                   help="also run Experiment III (vaicam experiment extensions) on the same "
+                        "profile and models, as a section of report.md")
     _workers_flag(r)
     r.set_defaults(func=cmd_reproduce)
 
@@ -247,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Further subcommands register themselves here (keeps this file about parsing).
-_EXTRA_COMMANDS: list[Callable] = [_register_faults]
+_EXTRA_COMMANDS: list[Callable] = [_register_faults, _register_tune_hybrid]
 
 
 def _single_threaded_blas():

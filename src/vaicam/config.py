@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
 from vaicam.errors import ConfigError
+from vaicam.plant.surfaces import SURFACE_NAMES
 
 
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
@@ -48,6 +49,9 @@ class PlantConfig:
     friction_mu: float = _f(0.2, lo=0.0, hi=2.0, doc="Coulomb sliding friction coefficient")
     friction_vs_mps: float = _f(0.002, lo=1e-5, hi=0.1, lo_open=True,
                                 doc="regularisation speed of the tanh Coulomb model")
+    surface: str = _f("default", choices=SURFACE_NAMES,
+                      doc="named table surface (vaicam.plant.surfaces): stiffness and mu "
+                          "along the path; 'default' = the table above, unchanged")
     contact_timeconst_s: float = _f(0.005, lo=0.002, hi=0.1,
                                     doc="MuJoCo solref time constant of the tip-table contact")
     contact_dampratio: float = _f(1.0, lo=0.1, hi=5.0)
@@ -148,8 +152,64 @@ class OptimizerConfig:
                         doc="beta on r - r_prev (paper) or on the total setpoint change (ORACLE code)")
     search: str = _f("coarse_to_fine", choices=("dense", "coarse_to_fine"),
                      doc="coarse_to_fine reaches the dense argmin (within one cell on >= 99.9 % "
-                         "of closed-loop steps, vaicam bench) with ~10 instead of 61 "
+                         "of closed-loop steps, vaicam bench) with ~5-8 instead of 61 "
                          "evaluations; dense is the reference mode")
+    coarse_points: int = _f(3, lo=3, hi=10001,
+                            doc="coarse_to_fine: evenly spaced points of the first pass (both "
+                                "ends and r = 0 always; 3 = just those, next to the previous "
+                                "optimum's neighbours). 7 was the first default: same argmin on "
+                                "the closed-loop bench episodes, ~4 more evaluations per step")
+
+
+@dataclass(frozen=True)
+class OptimizerPlusConfig:
+    """VAICAM+ (controller ``vaicam_plus`` only; ``vaicam.control.optimizer_plus``).
+
+    Defaults = the variant chosen on the tuning set (docs/vaicam_plus.md): the residual
+    bleed at 5 Hz; the spread term and the lookahead stay off (neutral values: spread_weight
+    0, bleed_rate_hz 0, lookahead_steps 1). ORACLE and VAICAM never read this section.
+    """
+
+    spread_weight: float = _f(0.0, lo=0.0, hi=1e3,
+                              doc="lambda [N/N]: cost + lambda * members' force spread")
+    bleed_rate_hz: float = _f(5.0, lo=0.0, hi=1000.0,
+                              doc="residual moved into the DFC setpoint per second (bumpless; "
+                                  "b = rate * dt * r each period); 0 = off")
+    bleed_threshold: float = _f(0.0, lo=0.0, hi=1.0,
+                                doc="bleed only while |r| >= this fraction of rho")
+    bleed_max_m: float = _f(0.01, lo=0.0, hi=0.05,
+                            doc="cap of the total setpoint shift by the bleed per contact")
+    lookahead_steps: int = _f(1, lo=1, hi=50,
+                              doc="hold each candidate this many steps and roll the model; 1 = off")
+    lookahead_weighting: str = _f("uniform", choices=("uniform", "terminal"),
+                                  doc="force term: mean over the horizon or its last step")
+
+
+@dataclass(frozen=True)
+class HybridConfig:
+    """Hybrid force-impedance baseline (controller ``hybrid``; ``vaicam.control.hybrid``).
+
+    Explicit force control along the normal with feed-forward of the reference and
+    compensation of the motion-induced dynamics; impedance (``impedance`` section)
+    in the tangential directions and orientation. Defaults: ``vaicam tune-hybrid``
+    on the DMA training plans (docs/hybrid.md).
+    """
+
+    kp: float = _f(0.0, lo=0.0, hi=10.0, doc="[N/N] proportional gain on f_ref - f_meas "
+                                              "(>= 1 oscillates: one-period sensor delay)")
+    ki_hz: float = _f(100.0, lo=0.0, hi=1000.0, doc="[1/s] integral gain on f_ref - f_meas")
+    integral_limit_n: float = _f(20.0, lo=0.0, hi=100.0, lo_open=True,
+                                 doc="[N] anti-windup bound of the integral term")
+    kd_z_nspm: float = _f(30.0, lo=0.0, hi=1000.0,
+                          doc="[N s/m] damping of the normal velocity (bounces, lift-off)")
+    f_cmd_max_n: float = _f(50.0, lo=0.0, hi=500.0, lo_open=True,
+                            doc="[N] bound of the commanded normal force (the loop also caps it at "
+                                "0.9 x safety.force_limit_n)")
+    compensate_dynamics: bool = _f(True, doc="cancel the motion-induced coupling along the "
+                                             "normal (task-space mobility, J-dot qd, "
+                                             "tangential contact forces)")
+    motion_feedforward: bool = _f(True, doc="feed-forward Lambda (a_d - J-dot qd) in the "
+                                            "impedance-controlled directions")
 
 
 @dataclass(frozen=True)
@@ -184,7 +244,10 @@ class EnsembleConfig:
 class EpisodeConfig:
     """One episode: which controller, which position and force references."""
 
-    controller: str = _f("dfc", choices=("dfc", "oracle", "vaicam"))
+    controller: str = _f("dfc", choices=("dfc", "oracle", "vaicam", "vaicam_plus", "vaicam_p",
+                                         "bound", "hybrid"),
+                         doc="vaicam_p: VAICAM on a DMA-P model (tangential position in "
+                             "the state, layout 'dmap')")
     speed_mps: float = _f(0.1, lo=0.0, hi=1.0, doc="0 = static waypoint")
     length_m: float = _f(1.2, lo=0.0, hi=1.3, lo_open=True)
     accel_mps2: float = _f(1.0, lo=0.01, hi=13.0, doc="ramp acceleration of the line")
@@ -213,8 +276,10 @@ class VaicamConfig:
     dfc: DFCConfig = field(default_factory=DFCConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    optimizer_plus: OptimizerPlusConfig = field(default_factory=OptimizerPlusConfig)
     ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    hybrid: HybridConfig = field(default_factory=HybridConfig)
 
 
 def default_config() -> VaicamConfig:

@@ -58,6 +58,9 @@ class ForceTrackingController:
             raise ValueError("a residual optimizer needs the model's state layout")
         self._state = np.zeros(layout.n_state if layout else 0)
         self._has_v = layout is not None and "v_tan_mps" in layout.state_columns
+        # DMA-P: slot of the position along the path (-1: the layout has none)
+        self._y_slot = (layout.state_columns.index("y_m")
+                        if layout is not None and "y_m" in layout.state_columns else -1)
         self.rho = cfg.optimizer.rho_m
         self._confirm_steps = max(1, round(cfg.dfc.contact_confirm_s / self.dt))
         self.exploration: np.ndarray | None = None  # per-contact-step residual (data collection)
@@ -70,6 +73,11 @@ class ForceTrackingController:
         # 0 (or a disabled supervisor) = no contact-loss recovery
         self._drop_m = drop if drop > 0 and sup_cfg.enabled else math.inf
         self._lost_n = 0.5 * cfg.dfc.contact_threshold_n
+        # VAICAM+ residual bleed (vaicam.control.optimizer_plus): only an optimizer that
+        # carries bleed settings enables it; ORACLE / VAICAM (ResidualOptimizer) do not.
+        self._bleed_gain = float(getattr(optimizer, "bleed_rate_hz", 0.0)) * self.dt
+        self._bleed_min_m = float(getattr(optimizer, "bleed_threshold", 0.0)) * self.rho
+        self._bleed_max_m = float(getattr(optimizer, "bleed_max_m", 0.0))
         self.reset(0.0)
 
     def reset(self, z_start_m: float) -> None:
@@ -88,6 +96,7 @@ class ForceTrackingController:
         self.hold_steps = 0
         self.fallback_steps = 0
         self._k_contact = 0
+        self.bled_m = 0.0             # VAICAM+: total setpoint shift by the bleed (this contact)
         self.supervisor.reset()
         if self.optimizer is not None:
             self.optimizer.reset()
@@ -114,8 +123,11 @@ class ForceTrackingController:
         return self.supervisor.stop_reason
 
     def step(self, z_m: float, zdot_mps: float, v_tan_mps: float, f_z_n: float,
-             f_ref_n: float) -> float:
-        """One control period; returns the commanded z setpoint [m]."""
+             f_ref_n: float, y_m: float = 0.0) -> float:
+        """One control period; returns the commanded z setpoint [m].
+
+        ``y_m``: the tip's position along the path, used only by a model whose
+        layout has a ``y_m`` column (DMA-P)."""
         sup = self.supervisor
         if not sup.check_measurement(z_m, zdot_mps, v_tan_mps, f_z_n):
             self.hold = True
@@ -139,11 +151,13 @@ class ForceTrackingController:
             s[1] = zdot_mps
             if self._has_v:
                 s[2] = v_tan_mps
+            if self._y_slot >= 0:
+                s[self._y_slot] = y_m
             s[-1] = f_z_n
             r = opt.step(s, x_f, f_ref_n)
             spread = opt.last_spread_n
             if not sup.check_model(opt.last_ok, r, spread, opt.last_f_hat_n, z_m, zdot_mps,
-                                   v_tan_mps, f_z_n, x_f):
+                                   v_tan_mps, f_z_n, x_f, y_m):
                 if self.residual != 0.0:
                     # Bumpless transfer: the DFC setpoint absorbs the residual applied last
                     # period, so dropping the residual does not step the command (a 3 mm
@@ -156,6 +170,8 @@ class ForceTrackingController:
                 # The optimizer remembers what was applied (r = 0), so that the first
                 # trusted step after the fallback is regularised towards it.
                 opt.set_previous(0.0, x_f)
+            elif self._bleed_gain > 0.0 and r != 0.0 and abs(r) >= self._bleed_min_m:
+                x_f, r = self._bleed(x_f, r)
             # Logged: 0 where the model gave no finite spread (episode files hold no NaN).
             self.spread = spread if math.isfinite(spread) else 0.0
         elif self.exploration is not None:
@@ -165,6 +181,22 @@ class ForceTrackingController:
         self.residual = r
         self.z_cmd = x_f + r
         return self.z_cmd
+
+    def _bleed(self, x_f: float, r: float) -> tuple[float, float]:
+        """VAICAM+: move ``b = gain * r`` of the trusted residual into the DFC setpoint.
+
+        Bumpless: ``x_f + r`` is unchanged in this period; ``|r - b| <= |r| <= rho`` (b has
+        the sign of r and gain <= 1); the total shift stays within ``+-bleed_max_m``.
+        """
+        lim = self._bleed_max_m
+        total = min(max(self.bled_m + self._bleed_gain * r, -lim), lim)
+        b = total - self.bled_m
+        if b == 0.0 or abs(b) > abs(r) or b * r < 0.0:
+            return x_f, r
+        self.bled_m = total
+        self.dfc.z_ref_m += b
+        self.optimizer.shift_previous(-b)
+        return x_f + b, r - b
 
     def _contact_lost(self, z_m: float) -> float:
         """The surface went away (no force, tip below where it touched): re-approach.
@@ -197,6 +229,7 @@ class ForceTrackingController:
             self.recovering = False
             self._z_contact = z_m
             self.dfc.reset(self.z_cmd)
+            self.bled_m = 0.0
             return self.z_cmd
         self.z_cmd -= cfg.approach_speed_mps * self.dt
         self.x_f = self.z_cmd

@@ -66,6 +66,33 @@ class EpisodeResult:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass
+class LoopContext:
+    """The closed loop's objects, handed once to each loop hook before the first step.
+
+    For controllers that need more than the measurements (``vaicam.control.bound``
+    steps a copy of the plant ahead; ``vaicam.control.hybrid`` replaces the torque
+    law in contact). The arrays are the loop's own (read them, do not write them);
+    ``k`` is the current step index (set at the start of each step). A hook may set
+    ``torque_law``: ``law(f_ref_n, tau_out)`` then computes the joint torque instead
+    of the impedance law in phases 0-2 (phase 3, the retract, stays impedance), and
+    the torque still passes the safety filter.
+    """
+
+    plant: Plant
+    impedance: CartesianImpedance
+    safety: SafetyLayer
+    controller: ForceTrackingController
+    pos_d: np.ndarray
+    twist_d: np.ndarray
+    rot_des: np.ndarray
+    noise: np.ndarray
+    pos: np.ndarray
+    twist: np.ndarray
+    k: int = 0
+    torque_law: Any = None
+
+
 def build_position_reference(cfg: VaicamConfig, motion: str = "line", **kw):
     """The episode's position reference from ``cfg.episode`` (or explicit ``kw``)."""
     e = cfg.episode
@@ -93,7 +120,8 @@ def start_configuration(plant: Plant, x_m: float, y_m: float, z_m: float) -> tup
 
 def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | None = None,
                 optimizer=None, layout=None, progress: bool = False,
-                plant: Plant | None = None, faults=None, input_stats=None) -> EpisodeResult:
+                plant: Plant | None = None, faults=None, input_stats=None,
+                loop_hooks=()) -> EpisodeResult:
     """Simulate one episode and return its per-step columns and metrics.
 
     Args:
@@ -108,6 +136,9 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
             :class:`~vaicam.experiments.faults.FaultSpec`); None = nominal.
         input_stats: the model's training statistics for the supervisor's
             out-of-distribution check (default: from the optimizer's predictor).
+        loop_hooks: callables ``hook(ctx: LoopContext)`` run once before the first step;
+            the ``bound`` and ``hybrid`` controllers add theirs
+            (:func:`vaicam.experiments.controllers.loop_extensions`).
     """
     inj = None
     if faults:
@@ -132,19 +163,21 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     z0 = z_surface + cfg.dfc.approach_height_m
     q0, rot_des = start_configuration(plant, x0, y0, z0)
     plant.reset(q0, seed=e.seed)
+    from vaicam.experiments.controllers import loop_extensions
 
+    optimizer, layout, hooks = loop_extensions(cfg, optimizer, layout, loop_hooks)
     if inj is not None:
         optimizer = inj.bind(plant, optimizer)
     try:
         return _rollout(cfg, pos_ref, f_ref_fn, optimizer, layout, progress, plant, inj,
-                        input_stats, q0, rot_des, x0, y0, z0)
+                        input_stats, q0, rot_des, x0, y0, z0, hooks)
     finally:
         if inj is not None:
             inj.finish()
 
 
 def _rollout(cfg, pos_ref, f_ref_fn, optimizer, layout, progress, plant, inj, input_stats,
-             q0, rot_des, x0, y0, z0) -> EpisodeResult:
+             q0, rot_des, x0, y0, z0, hooks=()) -> EpisodeResult:
     """The closed loop of :func:`run_episode` (hot path)."""
     dt = plant.dt
     e = cfg.episode
@@ -176,6 +209,12 @@ def _rollout(cfg, pos_ref, f_ref_fn, optimizer, layout, progress, plant, inj, in
     pos = inj.pos if inj is not None else st.tip_pos_m
     tw = inj.twist if inj is not None else st.tip_twist
     sup = ctrl.supervisor
+    ctx = law = None
+    if hooks:
+        ctx = LoopContext(plant, imp, safety, ctrl, pos_d, twist_d, rot_des, noise, pos, tw)
+        for hook in hooks:
+            hook(ctx)
+        law = ctx.torque_law
     status = "completed"
     ph = 0
     t_phase = 0.0  # time when the current phase began
@@ -197,6 +236,8 @@ def _rollout(cfg, pos_ref, f_ref_fn, optimizer, layout, progress, plant, inj, in
     k = 0
     for k in range(n_max):  # noqa: B007 - k is used after the loop
         t = k * dt
+        if ctx is not None:
+            ctx.k = k
         plant.sense(noise[k])
         f_meas = st.f_z_n if inj is None else inj.apply(k, st)
         v_tan = math.hypot(tw[0], tw[1])
@@ -229,7 +270,7 @@ def _rollout(cfg, pos_ref, f_ref_fn, optimizer, layout, progress, plant, inj, in
                 break
             sup.check_measurement(pos[2], tw[2], v_tan, f_meas)  # keeps f_safe_n current
         else:
-            z_cmd = ctrl.step(pos[2], tw[2], v_tan, f_meas, f_ref)
+            z_cmd = ctrl.step(pos[2], tw[2], v_tan, f_meas, f_ref, y_m=pos[1])
             trip = safety.check_state(pos, sup.f_limit_n)  # see ForceTrackingController.f_limit_n
             if trip is None and sup.stop_reason is not None:
                 trip = sup.stop_reason
@@ -241,8 +282,11 @@ def _rollout(cfg, pos_ref, f_ref_fn, optimizer, layout, progress, plant, inj, in
                 twist_d[:] = 0.0
             else:
                 pos_d[2] = z_cmd
-        imp.torque(pos, st.tip_rot, tw, pos_d, rot_des, twist_d, st.q, st.qd,
-                   st.jac, st.mass_matrix, st.bias_nm, tau, st.minv_jac_t)
+        if law is None or ph == 3:
+            imp.torque(pos, st.tip_rot, tw, pos_d, rot_des, twist_d, st.q, st.qd,
+                       st.jac, st.mass_matrix, st.bias_nm, tau, st.minv_jac_t)
+        else:
+            law(f_ref, tau)
         safety.filter(tau, tau)
         plant.actuate(tau)
         tau_log[k] = tau

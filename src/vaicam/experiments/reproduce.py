@@ -62,7 +62,8 @@ class _Timer:
 
 def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None = None,
               fresh: bool = False, cfg: VaicamConfig | None = None, progress: bool = True,
-              executor=None) -> dict[str, Any]:
+              executor=None, extensions: bool = False) -> dict[str, Any]:
+    """Run (or resume) the study; ``extensions`` adds Experiment III (DIR/extensions/)."""
     from vaicam.experiments.experiment_control import run_experiment_control
     from vaicam.experiments.experiment_ma import run_experiment_ma
     from vaicam.experiments.report import write_report
@@ -100,12 +101,26 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
                   workers=workers, progress=progress, executor=executor)))
     ma = json.loads(ma_json.read_text())
     control = json.loads(ctrl_json.read_text())
-    for sub in ("ma", "control"):  # figures next to report.md
+    subs = ["ma", "control"]
+    ext_section = None
+    if extensions:
+        from vaicam.experiments.experiment_ext import run_experiment_extensions
+
+        ext_json = out / "extensions" / "extensions.json"
+        timer.run("experiment_extensions", _stage_done(out / "extensions", ext_json, key),
+                  lambda: _mark(out / "extensions", key, run_experiment_extensions(
+                      profile, out / "extensions", cfg=cfg, models=models, seed=seed,
+                      workers=workers, progress=progress, executor=executor)))
+        ext_section = _extensions_section(json.loads(ext_json.read_text()))
+        subs.append("extensions")
+    for sub in subs:  # figures next to report.md
         for fig in (out / sub).glob("*.png"):
             shutil.copyfile(fig, out / fig.name)
     timing = dict(timer.times)
     _log(f"this run took {time.perf_counter() - t_total:.1f} s")
     extra = [_datasets_section(data), _models_section(models)]
+    if ext_section:
+        extra.insert(0, ext_section)
     write_report(out, profile, ma, control, timing, to_dict(cfg), extra_sections=extra)
     _log(f"report: {out / 'report.md'}")
     return json.loads((out / "results.json").read_text())
@@ -150,3 +165,16 @@ def _models_section(models: dict[str, Path]) -> str:
         lines.append(f"| {name} | {h.get('n_train')} | {h.get('best_epoch')} | "
                      f"{h.get('best_val_loss'):.4g} | {h.get('wall_time_s', 0):.1f} |")
     return "\n".join(lines) + "\n"
+
+
+def _extensions_section(ext: dict[str, Any]) -> str:
+    from vaicam.experiments.experiment_ext import extensions_table_markdown
+
+    return ("## Experiment III: beyond the paper (bound, hybrid baseline, VAICAM+, "
+            "DMA-P, unseen and variable surfaces)\n\n"
+            "Force-tracking RMSE [N] over the line segment, mean ± std per speed, on the "
+            "same test lines for every surface; `bound` = the same optimizer with the "
+            "simulator as its model (the method's ceiling). See "
+            "`extensions/extensions.json`.\n\n" + extensions_table_markdown(ext)
+            + "\n![Experiment III RMSE](fig_extensions_rmse.png)\n\n"
+            "![Experiment III trace](fig_extensions_trace.png)\n")

@@ -50,7 +50,9 @@ _REQUIRED_KEYS = ("format_version", "layout", "architecture", "normalization", "
                   "package_version", "weights_sha256")
 
 #: Which controller uses each layout (the inverse of CONTROLLER_LAYOUT).
-LAYOUT_CONTROLLER: dict[str, str] = {v: k for k, v in CONTROLLER_LAYOUT.items()}
+LAYOUT_CONTROLLER: dict[str, str] = {}
+for _c, _l in CONTROLLER_LAYOUT.items():          # the first (paper) controller of a layout
+    LAYOUT_CONTROLLER.setdefault(_l, _c)
 
 
 def _jsonable(obj: Any) -> Any:

@@ -1,0 +1,203 @@
+"""The perfect-model reference controller ``bound``: VAICAM's optimizer with the simulator
+as its model (the method's ceiling in this plant; not deployable).
+
+Same :class:`~vaicam.control.optimizer.ResidualOptimizer`, same ``OptimizerConfig``
+(cost, grid, search) as VAICAM; only the force predictor differs. For every
+candidate setpoint ``x_c = x_f + r`` the :class:`PerfectModelPredictor`
+
+1. copies the true plant state into scratch data (``mujoco.mj_copyData``, the data
+   as it is after this period's ``mj_step1``) together with the plant's sensor
+   state (low-pass filter, contact normal force, friction: every scalar
+   attribute of the :class:`~vaicam.plant.plant.Plant`) and the tip position and
+   twist its friction model reads;
+2. computes the impedance torque the loop would send with that z setpoint: same
+   ``pos_d`` x/y, ``twist_d`` and ``rot_des`` as the real loop this period, the
+   controller's view of the tip (``pos``/``twist``), the same null-space posture;
+3. passes it through a copy of the safety filter (the rate limit depends on the
+   last torque sent: the scratch layer starts from the real layer's ``last_tau``);
+4. actuates and senses exactly as ``Plant.actuate`` + the next ``Plant.sense`` do
+   (the Plant's own methods, run on a shallow clone that owns its MjData and
+   buffers), with the noise sample the loop will use at step k+1;
+
+and returns the normal force the controller will read at k+1 (spread 0). The
+optimizer's ``last_f_hat_n`` at step k therefore equals the next reading
+bit for bit whenever the chosen residual is applied (tested). Exceptions, all
+outside the nominal loop: a supervisor fallback or hold (the residual is not
+applied), a safety stop (phase 3), and injected faults (the plant's reading,
+not the corrupted one, is predicted).
+
+The predictor needs the loop's objects: ``run_episode`` calls :meth:`bind_loop`
+with its :class:`~vaicam.experiments.episode.LoopContext` before the first step
+(found through ``optimizer.predictor.bind_loop``; see
+:func:`vaicam.experiments.controllers.loop_extensions`).
+
+Supervisor: the predictor has no input statistics, so the out-of-distribution
+check is skipped; the spread is 0; the plausibility check still applies.
+
+Cost: one ``mj_copyData`` + impedance law + safety filter + ``mj_step2`` +
+``mj_step1`` + sensor model per candidate, ~10 candidates per step with the
+default coarse-to-fine search (61 with ``search = 'dense'``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import mujoco
+import numpy as np
+
+from vaicam.control.impedance import CartesianImpedance
+from vaicam.control.safety import SafetyLayer
+from vaicam.errors import VaicamError
+from vaicam.ma.layouts import DMA, StateLayout
+
+#: Model fields the project changes at run time (surfaces rewrite the contact solref
+#: before each ``mj_step1``; the ``table_drop`` fault moves the table): the scratch
+#: model mirrors them from the real one.
+_MUTABLE_MODEL_FIELDS = ("geom_solref", "geom_solimp", "geom_pos", "geom_friction")
+
+
+def _scratch_plant(plant):
+    """A shallow clone of ``plant`` with its own MjModel, MjData, arrays and state.
+
+    Config and RNG are shared (the clone never draws noise); the model is a deep
+    copy, every numpy array attribute and the :class:`PlantState` are copied, so that
+    ``sense`` / ``actuate`` on the clone write nothing the real plant reads (a
+    surface with varying stiffness rewrites the model's solref in ``sense``).
+    """
+    scr = copy.copy(plant)
+    for name, v in vars(plant).items():
+        if isinstance(v, np.ndarray):
+            setattr(scr, name, v.copy())
+    scr.state = copy.deepcopy(plant.state)
+    scr.model = copy.deepcopy(plant.model)
+    scr.data = mujoco.MjData(scr.model)
+    if hasattr(scr, "_bind_views"):        # the plant's cached views of data and state
+        scr._bind_views()
+    if hasattr(plant, "_solref_rows"):     # views of the model's solref rows (surfaces)
+        scr._solref_rows = (scr.model.geom_solref[plant.tip_geom],
+                            scr.model.geom_solref[plant.table_geom])
+    return scr
+
+
+def _scalar_names(plant) -> tuple[str, ...]:
+    """The Plant's scalar attributes (filter state, contact force, friction, constants,
+    tuples of numbers such as the surface's last solref)."""
+    def scalar(v):
+        return isinstance(v, (bool, int, float)) or (
+            isinstance(v, tuple) and all(isinstance(x, (bool, int, float)) for x in v))
+    return tuple(n for n, v in vars(plant).items() if scalar(v))
+
+
+class PerfectModelPredictor:
+    """:class:`~vaicam.ma.layouts.ForcePredictor` that steps a copy of the simulator ahead.
+
+    Args:
+        layout: the state layout the controller fills (ignored by the prediction;
+            DMA by default).
+        exact: True: every candidate runs the whole impedance law and the whole
+            ``Plant.sense`` (bit-identical to the loop). False (default, ~2x
+            cheaper): the impedance torque is computed once and moved to each
+            candidate by its exact dependence on the z setpoint,
+            ``tau(z) = tau(z_0) + K_z (z - z_0) J_z^T`` (only ``h_z = K_z (z_d - z) + ...``
+            depends on it), and the next reading is formed from the kinematics of
+            the integrated state (``mj_kinematics``) and the plant's F/T model
+            (``Plant._read_ft``): the F/T sensor is computed in ``mj_step2``, so
+            ``mj_step1``'s other work does not change it. Differences to the
+            loop's reading: rounding only (< 1e-12 N measured).
+    """
+
+    def __init__(self, layout: StateLayout = DMA, exact: bool = False) -> None:
+        self.layout = layout
+        self.exact = bool(exact)
+        self._ctx = None
+        self._plant = None
+        self._scr = None
+        self._scalars: tuple[str, ...] = ()
+        self._imp: CartesianImpedance | None = None
+        self._safety: SafetyLayer | None = None
+        self._pos_d = np.zeros(3)
+        self._tau = np.zeros(7)
+        self._tau0 = np.zeros(7)
+        self._jz = np.zeros(7)
+        self.n_candidates = 0       # candidates simulated since bind_loop (cost accounting)
+
+    # ------------------------------------------------------------ loop binding
+    def bind_loop(self, ctx) -> None:
+        """Attach to an episode's loop (called by ``run_episode`` before the first step)."""
+        self._ctx = ctx
+        plant = ctx.plant
+        if plant is not self._plant:
+            self._plant = plant
+            self._scr = _scratch_plant(plant)
+            self._scalars = _scalar_names(plant)
+        imp = ctx.impedance
+        self._imp = CartesianImpedance(imp.cfg, imp.joint_damping)
+        self._safety = SafetyLayer(ctx.safety.cfg)
+        self.n_candidates = 0
+
+    # --------------------------------------------------------------- predictor
+    def predict_force(self, state: np.ndarray, z_cmd: np.ndarray, out_mean: np.ndarray,
+                      out_spread: np.ndarray) -> None:
+        """The reading at k+1 for each candidate z setpoint (``state`` is not needed)."""
+        ctx = self._ctx
+        if ctx is None:
+            raise VaicamError("the 'bound' controller's predictor steps the simulator: it only "
+                              "runs inside run_episode (no loop bound)")
+        plant, scr, st, s2 = ctx.plant, self._scr, ctx.plant.state, self._scr.state
+        src, dst, m = plant.data, scr.data, scr.model
+        for f in _MUTABLE_MODEL_FIELDS:
+            np.copyto(getattr(m, f), getattr(plant.model, f))
+        solref_src, solref_dst = plant.model.geom_solref, m.geom_solref
+        imp, saf, tau, pos_d = self._imp, self._safety, self._tau, self._pos_d
+        imp.q_posture[:] = ctx.impedance.q_posture
+        pos_d[0] = ctx.pos_d[0]
+        pos_d[1] = ctx.pos_d[1]
+        k1 = ctx.k + 1
+        noise = ctx.noise
+        noise_next = float(noise[k1]) if k1 < noise.shape[0] else 0.0
+        pos, tw, rot_des, twist_d = ctx.pos, ctx.twist, ctx.rot_des, ctx.twist_d
+        scalars = self._scalars
+        real_last = ctx.safety.last_tau
+        exact = self.exact
+        n = z_cmd.shape[0]
+        z0 = math.nan
+        if not exact:
+            # tau(z) is affine in the z setpoint: one impedance evaluation per call.
+            z0 = float(z_cmd[0])
+            pos_d[2] = z0 if math.isfinite(z0) else 0.0
+            imp.torque(pos, st.tip_rot, tw, pos_d, rot_des, twist_d, st.q, st.qd, st.jac,
+                       st.mass_matrix, st.bias_nm, self._tau0, st.minv_jac_t)
+            np.multiply(st.jac[2], imp.stiffness[2], out=self._jz)
+        for i in range(n):
+            z = float(z_cmd[i])
+            if not (math.isfinite(z) and (exact or math.isfinite(z0))):
+                out_mean[i] = math.nan
+                out_spread[i] = math.nan
+                continue
+            mujoco.mj_copyData(dst, m, src)
+            if exact:       # the previous candidate's sense may have rewritten it
+                np.copyto(solref_dst, solref_src)
+            for name in scalars:
+                setattr(scr, name, getattr(plant, name))
+            s2.tip_pos_m[:] = st.tip_pos_m
+            s2.tip_twist[:] = st.tip_twist
+            if exact:
+                pos_d[2] = z
+                imp.torque(pos, st.tip_rot, tw, pos_d, rot_des, twist_d, st.q, st.qd, st.jac,
+                           st.mass_matrix, st.bias_nm, tau, st.minv_jac_t)
+            else:
+                np.multiply(self._jz, z - z0, out=tau)
+                tau += self._tau0
+            saf.last_tau[:] = real_last
+            saf.filter(tau, tau)
+            scr.actuate(tau)
+            if exact:
+                scr.sense(noise_next)
+            else:
+                mujoco.mj_kinematics(m, dst)
+                scr._read_ft(noise_next)
+            out_mean[i] = s2.f_z_n
+            out_spread[i] = 0.0
+        self.n_candidates += n

@@ -1,0 +1,302 @@
+"""Experiment III (beyond the paper): the method's ceiling, a stronger baseline, harder
+surfaces and VAICAM+.
+
+Controllers (``vaicam.experiments.controllers``):
+
+    dfc          the base controller
+    oracle       DFC + residual on the SMA (static data)
+    vaicam       DFC + residual on the DMA (moving data, default table)
+    vaicam_plus  VAICAM with the kept VAICAM+ extensions (docs/vaicam_plus.md)
+    vaicam_p     VAICAM on the DMA-P: tangential position in the state, trained on
+                 varied surfaces (protocol ``dma_surf``; never on the unseen ones)
+    hybrid       hybrid force-impedance control after Iskandar et al. 2023 (docs/hybrid.md)
+    bound        the same optimizer with the simulator as its model (not deployable:
+                 the ceiling of the method in this plant)
+
+Surfaces (``vaicam.plant.surfaces``): the default table (the standard test set),
+an unseen uniform surface and a variable one (stiffness and friction changing
+along the line). Every surface gets the *same* test lines (references and seeds
+of the standard test set), so the comparison is paired.
+
+Profiles: ``quick`` (seconds-long lines at a few speeds, tiny models when none are
+given) and ``paper`` (the first :attr:`ExtSizes.per_speed` lines of the paper test
+set at :attr:`ExtSizes.speeds`; the 0.01 m/s lines, 120 s each, are left out to
+keep the bound -- one physics step per candidate -- affordable).
+
+Outputs in ``OUT``: ``extensions.json`` (``speeds_mps``, ``surfaces``,
+``controllers``, ``rmse_n[controller][surface] = {"mean": [...], "std": [...]}``,
+ratios to the bound and to VAICAM, invariant counts), ``table_extensions.md``,
+``fig_extensions_rmse.png``, ``fig_extensions_trace.png``; per-episode results are
+cached under ``OUT/episodes/`` like Experiment II.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vaicam.config import VaicamConfig, default_config, to_dict
+from vaicam.data.protocols import EpisodePlan, plan_protocol
+from vaicam.errors import ConfigError
+from vaicam.io import atomic_write_json, atomic_write_text, sha256_file
+
+EXT_CONTROLLERS = ("dfc", "oracle", "vaicam", "vaicam_plus", "vaicam_p", "hybrid", "bound")
+#: (surface name, what it stands for)
+EXT_SURFACES = (("default", "training table (standard test set)"),
+                ("soft", "unseen: uniformly softer"),
+                ("pad_mu", "variable: soft pad + mu ramp 0.1 -> 0.4"))
+MODEL_OF = {"oracle": "sma", "vaicam": "dma", "vaicam_plus": "dma", "vaicam_p": "dmap"}
+TRACE_SURFACE = "pad_mu"
+TRACE_SPEED_MPS = 0.30
+EXT_GROUP = 3
+
+
+@dataclass(frozen=True)
+class ExtSizes:
+    speeds: tuple[float, ...]
+    per_speed: int
+
+
+EXT_SIZES = {"quick": ExtSizes((0.1, 0.2, 0.5), 1),
+             "paper": ExtSizes((0.05, 0.1, 0.2, 0.3, 0.4, 0.5), 3)}
+
+
+def plan_extensions(profile: str, seed: int = 0,
+                    surfaces=tuple(s for s, _ in EXT_SURFACES)) -> dict[str, list[EpisodePlan]]:
+    """The test lines of Experiment III, per surface (same lines on every surface)."""
+    if profile not in EXT_SIZES:
+        raise ConfigError(f"unknown profile {profile!r}; valid: {', '.join(EXT_SIZES)}")
+    sz = EXT_SIZES[profile]
+    picked: list[EpisodePlan] = []
+    count: dict[float, int] = defaultdict(int)
+    for p in plan_protocol("test", profile, seed):
+        v = round(p.params["speed_mps"], 4)
+        if any(abs(v - s) < 1e-9 for s in sz.speeds) and count[v] < sz.per_speed:
+            count[v] += 1
+            picked.append(p)
+    missing = [s for s in sz.speeds if count[round(s, 4)] == 0]
+    if missing:
+        raise ConfigError(f"profile {profile!r} has no test lines at {missing} m/s")
+    return {s: [EpisodePlan(f"{p.name}@{s}", p.split, p.motion, p.seed,
+                            {**p.params, "surface": s}) for p in picked] for s in surfaces}
+
+
+def _model_ready(model_dir: Path, data_dir: Path) -> bool:
+    from vaicam.data.episodes import dataset_fingerprint
+    from vaicam.ma.checkpoint import load_checkpoint
+
+    try:
+        return load_checkpoint(model_dir).metadata.get(
+            "dataset_fingerprint") == dataset_fingerprint(data_dir)
+    except Exception:
+        return False
+
+
+def ensure_models(profile: str, root: Path, cfg: VaicamConfig, seed: int = 0,
+                  workers: int | None = None, progress: bool = True, executor=None,
+                  given: dict[str, Path] | None = None) -> dict[str, Path]:
+    """Model folders for sma / dma / dmap: the ``given`` ones, else collected and trained
+    under ``root`` (reused when complete). dmap trains on ``dma_surf`` data."""
+    from vaicam.data.collect import collect, dataset_is_complete
+    from vaicam.experiments.runner import run_tasks
+    from vaicam.ma.pipeline import train_task
+
+    given = dict(given or {})
+    protocol = {"sma": "sma", "dma": "dma", "dmap": "dma_surf"}
+    out: dict[str, Path] = {}
+    todo = []
+    for name, proto in protocol.items():
+        if name in given:
+            out[name] = Path(given[name])
+            continue
+        data = root / "data" / proto
+        if not dataset_is_complete(data, proto, profile, seed):
+            collect(proto, profile, data, seed=seed, workers=workers, cfg=cfg,
+                    progress=progress, executor=executor)
+        out[name] = root / "models" / name
+        if not _model_ready(out[name], data):
+            todo.append((str(data), name, str(out[name]), to_dict(cfg), seed))
+    if todo:
+        run_tasks(train_task, todo, workers=min(len(todo), workers or 2), desc="train",
+                  progress=progress)
+    return out
+
+
+def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConfig | None = None,
+                              models: dict[str, Path] | None = None, seed: int = 0,
+                              workers: int | None = None, progress: bool = True,
+                              executor=None, controllers=EXT_CONTROLLERS,
+                              surfaces=None) -> dict[str, Any]:
+    """Run Experiment III and write its outputs; returns the ``extensions.json`` dict.
+
+    ``models``: existing ``sma`` / ``dma`` / ``dmap`` folders to use (the others are
+    collected and trained under OUT); ``surfaces``: a subset of :data:`EXT_SURFACES`.
+    """
+    from vaicam.experiments.experiment_control import _control_group_task, lockstep_groups
+    from vaicam.experiments.runner import run_tasks
+
+    out = Path(out_dir)
+    cfg = cfg or default_config()
+    unknown = [c for c in controllers if c not in EXT_CONTROLLERS]
+    if unknown:
+        raise ConfigError(f"unknown controller(s) {unknown}; valid: {', '.join(EXT_CONTROLLERS)}")
+    need = {MODEL_OF[c] for c in controllers if c in MODEL_OF}
+    mdirs = ensure_models(profile, out, cfg, seed=seed, workers=workers, progress=progress,
+                          executor=executor, given={k: v for k, v in (models or {}).items()
+                                                    if k in need}) if need else {}
+    all_surfaces = [s for s, _ in EXT_SURFACES]
+    surfaces = list(surfaces or all_surfaces)
+    bad = [s for s in surfaces if s not in all_surfaces]
+    if bad:
+        raise ConfigError(f"unknown surface(s) {bad}; valid: {', '.join(all_surfaces)}")
+    plans = plan_extensions(profile, seed, surfaces=tuple(surfaces))
+    cfg_d = to_dict(cfg)
+    tp = plans.get(TRACE_SURFACE) or next(iter(plans.values()))
+    trace_name = min(tp, key=lambda p: abs(p.params["speed_mps"] - TRACE_SPEED_MPS)).name
+    tasks, index = [], []
+    for ctrl in controllers:
+        mdir = str(mdirs[MODEL_OF[ctrl]]) if ctrl in MODEL_OF else None
+        msha = sha256_file(Path(mdir) / "model.safetensors") if mdir else ""
+        for surface, sp in plans.items():
+            for grp in lockstep_groups(sp, EXT_GROUP):
+                caches = [str(out / "episodes" / ctrl / f"{p.name}.json") for p in grp]
+                want = [p.name == trace_name for p in grp]
+                tasks.append(([p.to_dict() for p in grp], cfg_d, ctrl, mdir, msha, caches, want))
+                index.extend((ctrl, surface, p) for p in grp)
+    # The bound's and the model controllers' groups are the long ones: start them first.
+    cost = {"bound": 10.0, "dfc": 1.0, "hybrid": 1.0}
+    order = sorted(range(len(tasks)), key=lambda i: -cost.get(tasks[i][2], 3.0) * sum(
+        p["params"]["length_m"] / p["params"]["speed_mps"] for p in tasks[i][0]))
+    done = run_tasks(_control_group_task, [tasks[i] for i in order], workers=workers,
+                     desc="experiment III", progress=progress, executor=executor)
+    grouped: list[Any] = [None] * len(tasks)
+    for i, r in zip(order, done, strict=True):
+        grouped[i] = r
+    results = [r for g in grouped for r in g]
+    ext = summarize(index, results, controllers, surfaces, EXT_SIZES[profile].speeds)
+    ext["profile"] = profile
+    ext["models"] = {k: str(v) for k, v in mdirs.items()}
+    trace = {r_ctrl: r["trace"] for (r_ctrl, _, _), r in zip(index, results, strict=True)
+             if "trace" in r}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "extensions.json", ext)
+    atomic_write_text(out / "table_extensions.md", extensions_table_markdown(ext))
+    plot_extensions(ext, out / "fig_extensions_rmse.png")
+    if trace:
+        plot_trace(trace, out / "fig_extensions_trace.png")
+    return ext
+
+
+def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
+    """Per controller, surface and speed: RMSE mean/std; ratios; safety counts."""
+    per: dict[tuple, list[float]] = defaultdict(list)
+    viol: dict[str, int] = defaultdict(int)
+    not_done: dict[str, int] = defaultdict(int)
+    fallback: dict[tuple, list[float]] = defaultdict(list)
+    for (ctrl, surface, p), r in zip(index, results, strict=True):
+        m = r["metrics"]
+        per[ctrl, surface, round(p.params["speed_mps"], 4)].append(
+            m["rmse_n"] if m["rmse_n"] is not None else math.nan)
+        iv = m.get("invariant_violations", 0)
+        viol[ctrl] += int(sum(iv.values()) if isinstance(iv, dict) else iv)
+        not_done[ctrl] += int(m["status"] != "completed")
+        fallback[ctrl, surface].append(r.get("fallback_fraction", 0.0))
+    speeds = [round(v, 4) for v in speeds]
+    rmse = {c: {s: {"mean": [float(np.mean(per[c, s, v])) for v in speeds],
+                    "std": [float(np.std(per[c, s, v])) for v in speeds],
+                    "n": [len(per[c, s, v]) for v in speeds]} for s in surfaces}
+            for c in controllers}
+
+    def ratio(a: str, b: str) -> dict[str, list[float | None]] | None:
+        if a not in rmse or b not in rmse:
+            return None
+        return {s: [(x / y if y and math.isfinite(x / y) else None)
+                    for x, y in zip(rmse[a][s]["mean"], rmse[b][s]["mean"], strict=True)]
+                for s in surfaces}
+
+    return {"speeds_mps": speeds, "surfaces": surfaces,
+            "surface_notes": dict(EXT_SURFACES), "controllers": list(controllers),
+            "rmse_n": rmse,
+            "ratio_vaicam_over_bound": ratio("vaicam", "bound"),
+            "ratio_vaicam_plus_over_vaicam": ratio("vaicam_plus", "vaicam"),
+            "ratio_vaicam_plus_over_bound": ratio("vaicam_plus", "bound"),
+            "ratio_vaicam_p_over_vaicam": ratio("vaicam_p", "vaicam"),
+            "ratio_hybrid_over_vaicam": ratio("hybrid", "vaicam"),
+            "invariant_violations": dict(viol), "episodes_not_completed": dict(not_done),
+            # share of line steps with the residual forced to 0 by the supervisor
+            "fallback_fraction": {c: {s: float(np.mean(fallback[c, s])) if fallback[c, s]
+                                      else 0.0 for s in surfaces} for c in controllers}}
+
+
+def _fmt(x) -> str:
+    return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3g}"
+
+
+def extensions_table_markdown(ext: dict[str, Any]) -> str:
+    """One table per surface: RMSE mean ± std per controller and speed, and the ratios."""
+    ctrls = ext["controllers"]
+    lines = []
+    for s in ext["surfaces"]:
+        lines += [f"### Surface `{s}` ({ext['surface_notes'].get(s, '')})", "",
+                  "| v [m/s] | " + " | ".join(ctrls) + " | VAICAM / bound | VAICAM+ / VAICAM |",
+                  "|---|" + "---|" * (len(ctrls) + 2)]
+        for i, v in enumerate(ext["speeds_mps"]):
+            cells = [f"{_fmt(ext['rmse_n'][c][s]['mean'][i])} ± {_fmt(ext['rmse_n'][c][s]['std'][i])}"
+                     for c in ctrls]
+            rb = (ext.get("ratio_vaicam_over_bound") or {}).get(s, [None] * (i + 1))[i]
+            rp = (ext.get("ratio_vaicam_plus_over_vaicam") or {}).get(s, [None] * (i + 1))[i]
+            lines.append(f"| {v:g} | " + " | ".join(cells) + f" | {_fmt(rb)} | {_fmt(rp)} |")
+        fb = [f"{c} {100 * ext['fallback_fraction'][c][s]:.0f} %" for c in ctrls
+              if c in MODEL_OF or c == "bound"]
+        if fb:
+            lines += ["", "Supervisor fallback (residual forced to 0) on the line: "
+                      + ", ".join(fb) + "."]
+        lines.append("")
+    lines.append("Safety: invariant violations per controller "
+                 + ", ".join(f"{c} {ext['invariant_violations'].get(c, 0)}" for c in ctrls)
+                 + "; episodes not completed "
+                 + ", ".join(f"{c} {ext['episodes_not_completed'].get(c, 0)}" for c in ctrls)
+                 + ".")
+    return "\n".join(lines) + "\n"
+
+
+def plot_extensions(ext: dict[str, Any], path: Path) -> None:
+    from vaicam.experiments.plots import _pyplot, save_figure
+
+    plt = _pyplot()
+    surfaces = ext["surfaces"]
+    fig, axes = plt.subplots(1, len(surfaces), figsize=(4.6 * len(surfaces), 3.8), sharey=True)
+    axes = np.atleast_1d(axes)
+    v = ext["speeds_mps"]
+    for ax, s in zip(axes, surfaces, strict=True):
+        for c in ext["controllers"]:
+            r = ext["rmse_n"][c][s]
+            ax.errorbar(v, r["mean"], yerr=r["std"], marker="o", ms=3, lw=1, capsize=2, label=c,
+                        ls="--" if c == "bound" else "-")
+        ax.set_title(f"{s}: {ext['surface_notes'].get(s, '')}", fontsize=9)
+        ax.set_xlabel("tangential speed [m/s]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("force RMSE [N]")
+    axes[-1].legend(fontsize=7)
+    save_figure(fig, path)
+
+
+def plot_trace(trace: dict[str, Any], path: Path) -> None:
+    from vaicam.experiments.plots import _pyplot, save_figure
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 3.8))
+    first = next(iter(trace.values()))
+    ax.plot(first["t_s"], first["f_ref_n"], "k--", lw=1.2, label="reference")
+    for c, tr in trace.items():
+        ax.plot(tr["t_s"], tr["f_z_n"], lw=0.8, label=c)
+    ax.set_xlabel("time on the line [s]")
+    ax.set_ylabel("normal force [N]")
+    ax.set_title(f"one test line on surface {TRACE_SURFACE} (speed nearest {TRACE_SPEED_MPS} m/s)")
+    ax.legend(fontsize=7, ncol=4)
+    save_figure(fig, path)

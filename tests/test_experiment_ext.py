@@ -1,0 +1,98 @@
+"""Experiment III: plans, summary, table, CLI errors, and a small end-to-end run."""
+
+import json
+import math
+
+import pytest
+
+from vaicam.cli import main
+from vaicam.data.protocols import plan_protocol
+from vaicam.errors import ConfigError
+from vaicam.experiments.experiment_ext import (
+    EXT_SIZES,
+    EXT_SURFACES,
+    extensions_table_markdown,
+    plan_extensions,
+    summarize,
+)
+
+
+def test_every_surface_gets_the_same_standard_test_lines():
+    plans = plan_extensions("paper")
+    assert set(plans) == {s for s, _ in EXT_SURFACES}
+    test = {p.name: p for p in plan_protocol("test", "paper")}
+    sz = EXT_SIZES["paper"]
+    for surface, sp in plans.items():
+        assert len(sp) == len(sz.speeds) * sz.per_speed
+        for p in sp:
+            base_name, s = p.name.split("@")
+            assert s == surface == p.params["surface"]
+            ref = test[base_name]                       # same line, reference and seed
+            assert p.seed == ref.seed
+            assert {k: v for k, v in p.params.items() if k != "surface"} == ref.params
+    with pytest.raises(ConfigError):
+        plan_extensions("huge")
+
+
+def _fake(ctrl, surface, speed, rmse, viol=0):
+    from vaicam.data.protocols import EpisodePlan
+
+    p = EpisodePlan(f"x@{surface}", "test", "line", 0, {"speed_mps": speed, "surface": surface})
+    return (ctrl, surface, p), {"metrics": {"rmse_n": rmse, "status": "completed",
+                                            "invariant_violations": {"torque_rate": viol}},
+                                "fallback_fraction": 0.25}
+
+
+def test_summary_ratios_and_table():
+    rows = [_fake("vaicam", "default", 0.1, 2.0), _fake("vaicam", "default", 0.1, 4.0),
+            _fake("bound", "default", 0.1, 1.0), _fake("bound", "default", 0.1, 2.0, viol=1)]
+    index, results = zip(*rows, strict=True)
+    ext = summarize(list(index), list(results), ("vaicam", "bound"), ["default"], (0.1,))
+    assert ext["rmse_n"]["vaicam"]["default"]["mean"] == [3.0]
+    assert ext["rmse_n"]["vaicam"]["default"]["std"] == [1.0]
+    assert ext["ratio_vaicam_over_bound"]["default"] == [2.0]
+    assert ext["ratio_vaicam_plus_over_vaicam"] is None
+    assert ext["invariant_violations"] == {"vaicam": 0, "bound": 1}
+    md = extensions_table_markdown(ext)
+    assert "| 0.1 | 3 ± 1 | 1.5 ± 0.5 | 2 | – |" in md
+    assert "bound 1" in md
+    assert ext["fallback_fraction"]["vaicam"]["default"] == 0.25
+    assert "vaicam 25 %" in md
+    json.dumps(ext)                                      # JSON-able
+    assert not any(isinstance(v, float) and math.isnan(v) for v in ext["ratio_vaicam_over_bound"]["default"])
+
+
+def test_cli_experiment_needs_its_folders(tmp_path, capsys):
+    assert main(["experiment", "ma", "--out", str(tmp_path / "o")]) == 2
+    assert "--sma --dma --test" in capsys.readouterr().err
+    assert main(["experiment", "extensions", "--out", str(tmp_path / "o"),
+                 "--controllers", "dfc,nope", "--no-progress"]) == 2
+    assert "unknown controller" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_quick_extensions_end_to_end_and_resume(tmp_path):
+    from helpers import train_tiny_dma
+
+    from vaicam.experiments.experiment_ext import run_experiment_extensions
+
+    dma = train_tiny_dma(tmp_path / "tiny")
+    out = tmp_path / "ext"
+    kw = {"models": {"dma": dma}, "controllers": ("dfc", "vaicam", "bound"),
+          "surfaces": ("default", "pad_mu"), "workers": 2, "progress": False}
+    ext = run_experiment_extensions("quick", out, **kw)
+    speeds = list(EXT_SIZES["quick"].speeds)
+    assert ext["speeds_mps"] == speeds and ext["surfaces"] == ["default", "pad_mu"]
+    for c in ("dfc", "vaicam", "bound"):
+        for s in ("default", "pad_mu"):
+            r = ext["rmse_n"][c][s]
+            assert len(r["mean"]) == len(r["std"]) == len(speeds)
+            assert all(math.isfinite(x) and x > 0 for x in r["mean"])
+        assert ext["invariant_violations"][c] == 0
+        assert ext["episodes_not_completed"][c] == 0
+    assert len(ext["ratio_vaicam_over_bound"]["default"]) == len(speeds)
+    for f in ("extensions.json", "table_extensions.md", "fig_extensions_rmse.png",
+              "fig_extensions_trace.png"):
+        assert (out / f).is_file(), f
+    again = run_experiment_extensions("quick", out, **kw)      # every episode cached
+    assert json.dumps(again, sort_keys=True) == json.dumps(ext, sort_keys=True)
