@@ -34,29 +34,34 @@ def test_every_surface_gets_the_same_standard_test_lines():
         plan_extensions("huge")
 
 
-def _fake(ctrl, surface, speed, rmse, viol=0):
+def _fake(ctrl, surface, speed, rmse, viol=0, status="completed"):
     from vaicam.data.protocols import EpisodePlan
 
     p = EpisodePlan(f"x@{surface}", "test", "line", 0, {"speed_mps": speed, "surface": surface})
-    return (ctrl, surface, p), {"metrics": {"rmse_n": rmse, "status": "completed",
+    return (ctrl, surface, p), {"metrics": {"rmse_n": rmse, "status": status,
                                             "invariant_violations": {"torque_rate": viol}},
                                 "fallback_fraction": 0.25}
 
 
 def test_summary_ratios_and_table():
     rows = [_fake("vaicam", "default", 0.1, 2.0), _fake("vaicam", "default", 0.1, 4.0),
-            _fake("bound", "default", 0.1, 1.0), _fake("bound", "default", 0.1, 2.0, viol=1)]
+            _fake("bound", "default", 0.1, 1.0), _fake("bound", "default", 0.1, 2.0, viol=1),
+            _fake("vaicam", "default", 0.1, None, status="force_limit_stop"),
+            _fake("vaicam", "default", 0.1, 9.0, status="force_limit_stop")]
     index, results = zip(*rows, strict=True)
     ext = summarize(list(index), list(results), ("vaicam", "bound"), ["default"], (0.1,))
     assert ext["rmse_n"]["vaicam"]["default"]["mean"] == [3.0]
-    assert ext["rmse_n"]["vaicam"]["default"]["std"] == [1.0]
+    assert ext["rmse_n"]["vaicam"]["default"]["std"] == [1.0]     # stops are not averaged
+    assert ext["rmse_n"]["vaicam"]["default"]["stopped"] == [2]
+    assert ext["episodes_not_completed"]["vaicam"] == 2
     assert ext["ratio_vaicam_over_bound"]["default"] == [2.0]
     assert ext["ratio_vaicam_plus_over_vaicam"] is None
     assert ext["invariant_violations"] == {"vaicam": 0, "bound": 1}
     md = extensions_table_markdown(ext)
-    assert "| 0.1 | 3 ± 1 | 1.5 ± 0.5 | 2 | – |" in md
+    assert "| 0.1 | 3 ± 1 (2 stops) | 1.5 ± 0.5 | 2 | – |" in md
     assert "bound 1" in md
     assert ext["fallback_fraction"]["vaicam"]["default"] == 0.25
+    json.dumps(ext, allow_nan=False)
     assert "vaicam 25 %" in md
     json.dumps(ext)                                      # JSON-able
     assert not any(isinstance(v, float) and math.isnan(v) for v in ext["ratio_vaicam_over_bound"]["default"])

@@ -27,8 +27,27 @@ TRACE_SPEED_MPS = 0.20
 TRACE_DECIMATE = 10  # keep every 10th sample (100 Hz) of the traced episode
 
 _MODELS: dict[str, Any] = {}  # per-process cache: model dir -> loaded checkpoint
-#: Test lines per lock-step group (half of the 10 lines of one speed at ``paper``).
-LOCKSTEP_GROUP = 5
+#: Test lines per lock-step group. 1 (off): measured on the 2-core machine (0.3 m/s
+#: VAICAM lines, CPU us per episode step, docs/performance.md), batching E episodes
+#: saves ~2-12 us of the ~62 us model evaluation per step, but E interleaved plants,
+#: loggers and optimizers no longer fit the 2 MB L2 next to the 1 MB of weights:
+#: E = 2: 155 vs 152 alone, E = 3: 164 vs 165, E = 5: 236 vs 148.
+LOCKSTEP_GROUP = 1
+
+
+def run_groups_longest_first(tasks: list[tuple], cost, desc: str, workers, progress,
+                             executor) -> list[dict[str, Any]]:
+    """Run :func:`_control_group_task` over ``tasks``, the costliest first (``cost(task)``);
+    returns the per-episode results flattened in task order."""
+    from vaicam.experiments.runner import run_tasks
+
+    order = sorted(range(len(tasks)), key=lambda i: -cost(tasks[i]))
+    done = run_tasks(_control_group_task, [tasks[i] for i in order], workers=workers,
+                     desc=desc, progress=progress, executor=executor)
+    grouped: list[Any] = [None] * len(tasks)
+    for i, r in zip(order, done, strict=True):
+        grouped[i] = r
+    return [r for g in grouped for r in g]
 
 
 def _sim_seconds(plan_ds: list[dict[str, Any]]) -> float:
@@ -93,6 +112,9 @@ def run_group(plans: list[EpisodePlan], cfg, controller: str, model_dir: str | N
         return [run_plan(p, cfg, controller, *make_residual_controller(
             from_dict({"episode": {"controller": controller}}, cfg), None)) for p in plans]
     model = _model(model_dir, CONTROLLER_LAYOUT[controller])
+    if len(plans) == 1:
+        return [run_plan(plans[0], cfg, controller,
+                         *make_residual_controller(cfg, None, model=model))]
     hub = LockstepHub(model.predictor(), max_group=len(plans))
 
     def episode(plan):
@@ -172,7 +194,6 @@ def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: s
     model calls batched; 1 = every episode on its own).
     """
     from vaicam.experiments.report import write_control_outputs
-    from vaicam.experiments.runner import run_tasks
 
     out = Path(out_dir)
     ds = load_dataset(test_dir, verify=True)
@@ -200,13 +221,8 @@ def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: s
                           [p.name == trace_plan for p in grp]))
             index.extend((ctrl, p) for p in grp)
     # Longest groups first (the 0.01 m/s lines take 120 s each): balances the workers.
-    order = sorted(range(len(tasks)), key=lambda i: -_sim_seconds(tasks[i][0]))
-    done = run_tasks(_control_group_task, [tasks[i] for i in order], workers=workers,
-                     desc="experiment II", progress=progress, executor=executor)
-    grouped: list[Any] = [None] * len(tasks)
-    for i, r in zip(order, done, strict=True):
-        grouped[i] = r
-    results = [r for g in grouped for r in g]
+    results = run_groups_longest_first(tasks, lambda t: _sim_seconds(t[0]), "experiment II",
+                                       workers, progress, executor)
     if dfc_results is not None:
         index = [("dfc", p) for p in plans] + index
         results = dfc_results + results

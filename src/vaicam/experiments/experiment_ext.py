@@ -53,7 +53,7 @@ EXT_SURFACES = (("default", "training table (standard test set)"),
 MODEL_OF = {"oracle": "sma", "vaicam": "dma", "vaicam_plus": "dma", "vaicam_p": "dmap"}
 TRACE_SURFACE = "pad_mu"
 TRACE_SPEED_MPS = 0.30
-EXT_GROUP = 3
+EXT_GROUP = 1  # see experiment_control.LOCKSTEP_GROUP
 
 
 @dataclass(frozen=True)
@@ -137,8 +137,11 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConf
     ``models``: existing ``sma`` / ``dma`` / ``dmap`` folders to use (the others are
     collected and trained under OUT); ``surfaces``: a subset of :data:`EXT_SURFACES`.
     """
-    from vaicam.experiments.experiment_control import _control_group_task, lockstep_groups
-    from vaicam.experiments.runner import run_tasks
+    from vaicam.experiments.experiment_control import (
+        _sim_seconds,
+        lockstep_groups,
+        run_groups_longest_first,
+    )
 
     out = Path(out_dir)
     cfg = cfg or default_config()
@@ -169,15 +172,10 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConf
                 tasks.append(([p.to_dict() for p in grp], cfg_d, ctrl, mdir, msha, caches, want))
                 index.extend((ctrl, surface, p) for p in grp)
     # The bound's and the model controllers' groups are the long ones: start them first.
-    cost = {"bound": 10.0, "dfc": 1.0, "hybrid": 1.0}
-    order = sorted(range(len(tasks)), key=lambda i: -cost.get(tasks[i][2], 3.0) * sum(
-        p["params"]["length_m"] / p["params"]["speed_mps"] for p in tasks[i][0]))
-    done = run_tasks(_control_group_task, [tasks[i] for i in order], workers=workers,
-                     desc="experiment III", progress=progress, executor=executor)
-    grouped: list[Any] = [None] * len(tasks)
-    for i, r in zip(order, done, strict=True):
-        grouped[i] = r
-    results = [r for g in grouped for r in g]
+    weight = {"bound": 10.0, "dfc": 1.0, "hybrid": 1.0}
+    results = run_groups_longest_first(
+        tasks, lambda t: weight.get(t[2], 3.0) * _sim_seconds(t[0]), "experiment III",
+        workers, progress, executor)
     ext = summarize(index, results, controllers, surfaces, EXT_SIZES[profile].speeds)
     ext["profile"] = profile
     ext["models"] = {k: str(v) for k, v in mdirs.items()}
@@ -195,27 +193,36 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConf
 def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
     """Per controller, surface and speed: RMSE mean/std; ratios; safety counts."""
     per: dict[tuple, list[float]] = defaultdict(list)
+    stops: dict[tuple, int] = defaultdict(int)
     viol: dict[str, int] = defaultdict(int)
     not_done: dict[str, int] = defaultdict(int)
     fallback: dict[tuple, list[float]] = defaultdict(list)
     for (ctrl, surface, p), r in zip(index, results, strict=True):
         m = r["metrics"]
-        per[ctrl, surface, round(p.params["speed_mps"], 4)].append(
-            m["rmse_n"] if m["rmse_n"] is not None else math.nan)
+        cell = (ctrl, surface, round(p.params["speed_mps"], 4))
+        if m["status"] == "completed" and m["rmse_n"] is not None:
+            per[cell].append(m["rmse_n"])
+        else:              # a safety stop: its partial-segment RMSE is not comparable
+            stops[cell] += 1
         iv = m.get("invariant_violations", 0)
         viol[ctrl] += int(sum(iv.values()) if isinstance(iv, dict) else iv)
         not_done[ctrl] += int(m["status"] != "completed")
         fallback[ctrl, surface].append(r.get("fallback_fraction", 0.0))
     speeds = [round(v, 4) for v in speeds]
-    rmse = {c: {s: {"mean": [float(np.mean(per[c, s, v])) for v in speeds],
-                    "std": [float(np.std(per[c, s, v])) for v in speeds],
-                    "n": [len(per[c, s, v]) for v in speeds]} for s in surfaces}
+    def stat(f, xs):
+        return float(f(xs)) if xs else None
+
+    # Mean / std over the completed episodes; "stopped" counts the safety stops.
+    rmse = {c: {s: {"mean": [stat(np.mean, per[c, s, v]) for v in speeds],
+                    "std": [stat(np.std, per[c, s, v]) for v in speeds],
+                    "n": [len(per[c, s, v]) for v in speeds],
+                    "stopped": [stops[c, s, v] for v in speeds]} for s in surfaces}
             for c in controllers}
 
     def ratio(a: str, b: str) -> dict[str, list[float | None]] | None:
         if a not in rmse or b not in rmse:
             return None
-        return {s: [(x / y if y and math.isfinite(x / y) else None)
+        return {s: [(x / y if x is not None and y else None)
                     for x, y in zip(rmse[a][s]["mean"], rmse[b][s]["mean"], strict=True)]
                 for s in surfaces}
 
@@ -237,6 +244,12 @@ def _fmt(x) -> str:
     return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3g}"
 
 
+def _cell(r: dict[str, list], i: int) -> str:
+    stopped = r.get("stopped", [0] * (i + 1))[i]
+    txt = "–" if r["mean"][i] is None else f"{_fmt(r['mean'][i])} ± {_fmt(r['std'][i])}"
+    return txt + (f" ({stopped} stop{'s' if stopped > 1 else ''})" if stopped else "")
+
+
 def extensions_table_markdown(ext: dict[str, Any]) -> str:
     """One table per surface: RMSE mean ± std per controller and speed, and the ratios."""
     ctrls = ext["controllers"]
@@ -246,8 +259,7 @@ def extensions_table_markdown(ext: dict[str, Any]) -> str:
                   "| v [m/s] | " + " | ".join(ctrls) + " | VAICAM / bound | VAICAM+ / VAICAM |",
                   "|---|" + "---|" * (len(ctrls) + 2)]
         for i, v in enumerate(ext["speeds_mps"]):
-            cells = [f"{_fmt(ext['rmse_n'][c][s]['mean'][i])} ± {_fmt(ext['rmse_n'][c][s]['std'][i])}"
-                     for c in ctrls]
+            cells = [_cell(ext["rmse_n"][c][s], i) for c in ctrls]
             rb = (ext.get("ratio_vaicam_over_bound") or {}).get(s, [None] * (i + 1))[i]
             rp = (ext.get("ratio_vaicam_plus_over_vaicam") or {}).get(s, [None] * (i + 1))[i]
             lines.append(f"| {v:g} | " + " | ".join(cells) + f" | {_fmt(rb)} | {_fmt(rp)} |")
@@ -257,6 +269,9 @@ def extensions_table_markdown(ext: dict[str, Any]) -> str:
             lines += ["", "Supervisor fallback (residual forced to 0) on the line: "
                       + ", ".join(fb) + "."]
         lines.append("")
+    lines.append("RMSE over the completed episodes of each cell; \"stop\" = an episode ended "
+                 "by a safety stop (force limit), not counted in the RMSE.")
+    lines.append("")
     lines.append("Safety: invariant violations per controller "
                  + ", ".join(f"{c} {ext['invariant_violations'].get(c, 0)}" for c in ctrls)
                  + "; episodes not completed "
@@ -276,7 +291,9 @@ def plot_extensions(ext: dict[str, Any], path: Path) -> None:
     for ax, s in zip(axes, surfaces, strict=True):
         for c in ext["controllers"]:
             r = ext["rmse_n"][c][s]
-            ax.errorbar(v, r["mean"], yerr=r["std"], marker="o", ms=3, lw=1, capsize=2, label=c,
+            mean = [np.nan if x is None else x for x in r["mean"]]
+            std = [np.nan if x is None else x for x in r["std"]]
+            ax.errorbar(v, mean, yerr=std, marker="o", ms=3, lw=1, capsize=2, label=c,
                         ls="--" if c == "bound" else "-")
         ax.set_title(f"{s}: {ext['surface_notes'].get(s, '')}", fontsize=9)
         ax.set_xlabel("tangential speed [m/s]")
