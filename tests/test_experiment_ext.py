@@ -101,3 +101,16 @@ def test_quick_extensions_end_to_end_and_resume(tmp_path):
         assert (out / f).is_file(), f
     again = run_experiment_extensions("quick", out, **kw)      # every episode cached
     assert json.dumps(again, sort_keys=True) == json.dumps(ext, sort_keys=True)
+
+
+def test_dfc_gain_sweep_structure_and_the_stronger_integral_tracks_better():
+    from vaicam.experiments.dfc_gain import dfc_gain_sweep, main, to_markdown
+
+    r = dfc_gain_sweep(None, factors=(1.0, 8.0), speeds=(0.3,), n_per_speed=1,
+                       max_duration_s=1.0)
+    assert list(r["rmse_n"]) == ["dfc ki x1", "dfc ki x8"]
+    assert r["completed"] == {"dfc ki x1": "1/1", "dfc ki x8": "1/1"}
+    assert r["rmse_n"]["dfc ki x8"][0] < r["rmse_n"]["dfc ki x1"][0]
+    assert "| dfc ki x8 |" in to_markdown(r)
+    with pytest.raises(SystemExit):
+        main(["--bogus"])
