@@ -36,9 +36,9 @@ def impedance_loop(pos_des_fn, steps, start=(0.45, 0.0, 0.30), cfg=None):
     return xs, lam
 
 
-def simulate_short_dfc(root, flags, settle_s=0.3):
-    """Run ``vaicam simulate --controller dfc`` on a short line with a short settle; returns
-    the output folder (``root/run``)."""
+def simulate_short_dfc(root, flags, settle_s=0.3, controller="dfc"):
+    """Run ``vaicam simulate --controller CONTROLLER`` (default dfc) on a short line with
+    a short settle; returns the output folder (``root/run``)."""
     import json
 
     from vaicam import cli
@@ -46,7 +46,7 @@ def simulate_short_dfc(root, flags, settle_s=0.3):
     cfg = root / "config.json"
     cfg.write_text(json.dumps({"dfc": {"settle_s": settle_s}}))
     out = root / "run"
-    assert cli.main(["simulate", "--controller", "dfc", *flags, "--config", str(cfg),
+    assert cli.main(["simulate", "--controller", controller, *flags, "--config", str(cfg),
                      "--out", str(out)]) == 0
     return out
 

@@ -74,12 +74,9 @@ def test_unbound_predictor_refuses_to_guess():
 
 
 def test_cli_simulate_bound(tmp_path):
-    from vaicam import cli
+    from helpers import simulate_short_dfc
 
-    cfg = tmp_path / "c.json"
-    cfg.write_text(json.dumps({"dfc": {"settle_s": 0.2}}))
-    out = tmp_path / "run"
-    assert cli.main(["simulate", "--controller", "bound", "--speed", "0.2", "--length", "0.1",
-                     "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    out = simulate_short_dfc(tmp_path, ["--speed", "0.2", "--length", "0.1", "--no-progress"],
+                             settle_s=0.2, controller="bound")
     m = json.loads((out / "metrics.json").read_text())
     assert m["controller"] == "bound" and m["status"] == "completed"

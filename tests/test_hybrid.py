@@ -109,13 +109,13 @@ def test_law_at_rest_presses_with_the_commanded_force():
 
 
 def test_cli_simulate_hybrid_and_tune_hybrid(tmp_path):
+    from helpers import simulate_short_dfc
+
     from vaicam import cli
 
-    cfg = tmp_path / "c.json"
-    cfg.write_text(json.dumps({"dfc": {"settle_s": 0.2}}))
-    out = tmp_path / "run"
-    assert cli.main(["simulate", "--controller", "hybrid", "--speed", "0.2", "--length", "0.1",
-                     "--config", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    out = simulate_short_dfc(tmp_path, ["--speed", "0.2", "--length", "0.1", "--no-progress"],
+                             settle_s=0.2, controller="hybrid")
+    cfg = tmp_path / "config.json"
     m = json.loads((out / "metrics.json").read_text())
     assert m["controller"] == "hybrid" and m["status"] == "completed"
 
