@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from vaicam.config import OptimizerConfig
-from vaicam.config import OptimizerConfig as _OptimizerConfig
 from vaicam.control.analytic_model import GarbagePredictor, SpringForcePredictor
 from vaicam.control.optimizer import ResidualOptimizer, time_step
 from vaicam.errors import ConfigError
@@ -154,22 +153,22 @@ def test_ties_and_kinks_both_modes(search):
     three-point pass trades this for ~4 fewer evaluations per closed-loop step; see
     test_sparse_first_pass_* below for what it still finds.)"""
     n = 61
-    OptimizerConfig = functools.partial(_OptimizerConfig, coarse_points=7)  # noqa: N806
+    cfg7 = functools.partial(OptimizerConfig, coarse_points=7)
     # Two exact zeros of the model term (indices 10 and 50): the lower index wins.
     values = [5.0 + 0.1 * min(abs(i - 10), abs(i - 50)) for i in range(n)]
-    opt = ResidualOptimizer(OptimizerConfig(alpha=0.0, beta=0.0, search=search),
+    opt = ResidualOptimizer(cfg7(alpha=0.0, beta=0.0, search=search),
                             TablePredictor(values))
     assert grid_index(opt, opt.step(np.zeros(3), 0.0, 5.0)) == 10
     # A V-shaped model term between coarse points: the kink (index 17) is found.
     values = [5.0 + 0.1 * min(abs(i - 17), abs(i - 44) + 1) for i in range(n)]
-    opt = ResidualOptimizer(OptimizerConfig(search=search), TablePredictor(values))
+    opt = ResidualOptimizer(cfg7(search=search), TablePredictor(values))
     assert grid_index(opt, opt.step(np.zeros(3), 0.0, 5.0)) == 17
     # Flat model, beta only: the kink at r_prev wins; alpha only: r = 0.
-    opt = ResidualOptimizer(OptimizerConfig(alpha=0.0, beta=200.0, search=search),
+    opt = ResidualOptimizer(cfg7(alpha=0.0, beta=200.0, search=search),
                             TablePredictor([5.0] * n))
     opt.set_previous(0.0012)
     assert opt.step(np.zeros(3), 0.0, 3.0) == opt.grid_m[grid_index(opt, 0.0012)]
-    opt = ResidualOptimizer(OptimizerConfig(alpha=25.0, beta=0.0, search=search),
+    opt = ResidualOptimizer(cfg7(alpha=25.0, beta=0.0, search=search),
                             TablePredictor([5.0] * n))
     opt.set_previous(0.002)
     assert opt.step(np.zeros(3), 0.0, 3.0) == 0.0
@@ -434,10 +433,10 @@ def test_sparse_first_pass_finds_kinks_next_to_the_previous_optimum_and_roots():
     for root in (3, 17, 30, 44, 58):
         values = [5.0 - 0.1 * (i - root) for i in range(n)]       # h = 0 at index root
         for search in ("dense", "coarse_to_fine"):
-            opt = ResidualOptimizer(_OptimizerConfig(alpha=0.0, beta=0.0, search=search),
+            opt = ResidualOptimizer(OptimizerConfig(alpha=0.0, beta=0.0, search=search),
                                     TablePredictor(values))
             assert grid_index(opt, opt.step(np.zeros(3), 0.0, 5.0)) == root
     values = [5.0 + 0.1 * abs(i - 40) for i in range(n)]
-    opt = ResidualOptimizer(_OptimizerConfig(search="coarse_to_fine"), TablePredictor(values))
+    opt = ResidualOptimizer(OptimizerConfig(search="coarse_to_fine"), TablePredictor(values))
     opt.set_previous(opt.grid_m[39])
     assert grid_index(opt, opt.step(np.zeros(3), 0.0, 5.0)) == 40

@@ -98,7 +98,7 @@ import math
 import numpy as np
 
 from vaicam.config import HybridConfig, ImpedanceConfig, VaicamConfig
-from vaicam.control.impedance import rotation_error
+from vaicam.control.impedance import impedance_wrench, rotation_error
 from vaicam.control.linalg import spd_solve
 
 _Z = 2  # the force-controlled row (world z = the table normal)
@@ -198,15 +198,8 @@ class HybridForceImpedance:
         a = self._a
         np.matmul(jac, x.T, out=a)
         a += self._reg
-        d = self.damping
-        if self.critical:
-            d = self._d
-            np.multiply(self.stiffness, np.diag(np.linalg.inv(a)), out=d)
-            np.sqrt(d, out=d)
-            d *= 2.0 * self.icfg.damping_ratio
-        np.multiply(self.stiffness, e, out=h)
-        np.multiply(d, ve, out=self._tmp6)
-        h += self._tmp6                                        # impedance wrench, (3)
+        impedance_wrench(self.stiffness, self.damping, self.critical, self.icfg.damping_ratio,
+                         a, e, ve, self._d, self._tmp6, h)      # impedance wrench, (3)
         # Jdot qd by a backward difference of J over one period.
         jdqd = self._jdqd
         if self._j_valid:

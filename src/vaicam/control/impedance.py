@@ -47,6 +47,27 @@ def rotation_error(rot_des: np.ndarray, rot: np.ndarray, buf: np.ndarray, out: n
     out[0], out[1], out[2] = _axis_angle(*buf.ravel().tolist())
 
 
+def impedance_wrench(stiffness: np.ndarray, damping: np.ndarray, critical: bool,
+                     damping_ratio: float, lam_inv: np.ndarray, err: np.ndarray,
+                     verr: np.ndarray, d_buf: np.ndarray, tmp6: np.ndarray,
+                     out: np.ndarray) -> None:
+    """The Cartesian spring-damper wrench ``out = K e + D ve`` (6,), in place (hot path).
+
+    ``D`` is ``damping``, or with ``critical`` ``2 xi sqrt(K Lambda_ii)`` from the
+    (regularised) ``lam_inv = Lambda^-1``, written into ``d_buf``. Shared by the
+    impedance law and the hybrid force-impedance law.
+    """
+    d = damping
+    if critical:
+        d = d_buf
+        np.multiply(stiffness, np.diag(np.linalg.inv(lam_inv)), out=d)
+        np.sqrt(d, out=d)
+        d *= 2.0 * damping_ratio
+    np.multiply(stiffness, err, out=out)
+    np.multiply(d, verr, out=tmp6)
+    out += tmp6
+
+
 def _axis_angle(b00: float, b01: float, b02: float, b10: float, b11: float, b12: float,
                 b20: float, b21: float, b22: float) -> tuple[float, float, float]:
     """Axis-angle vector of a rotation matrix given row by row (plain floats)."""
@@ -140,15 +161,8 @@ class CartesianImpedance:
         lam_inv = self._lam_inv
         _dot(jac, x.T, lam_inv)  # Lambda^-1 = J M^-1 J^T (lightly regularised near singularities)
         lam_inv += self._reg
-        d = self.damping
-        if self.critical:
-            d = self._d
-            np.multiply(self.stiffness, np.diag(np.linalg.inv(lam_inv)), out=d)
-            np.sqrt(d, out=d)
-            d *= 2.0 * self.cfg.damping_ratio
-        np.multiply(self.stiffness, self._err, out=h)
-        np.multiply(d, self._verr, out=tmp6)
-        h += tmp6
+        impedance_wrench(self.stiffness, self.damping, self.critical, self.cfg.damping_ratio,
+                         lam_inv, self._err, self._verr, self._d, tmp6, h)
         _dot(h, jac, out)  # J^T h
         out += bias
         np.multiply(self.joint_damping, qd, out=tmp7)
@@ -184,15 +198,8 @@ class CartesianImpedance:
         lam_inv = self._lam_inv
         np.matmul(jac, x.T, out=lam_inv)
         lam_inv += self._reg
-        d = self.damping
-        if self.critical:
-            d = self._d
-            np.multiply(self.stiffness, np.diag(np.linalg.inv(lam_inv)), out=d)
-            np.sqrt(d, out=d)
-            d *= 2.0 * self.cfg.damping_ratio
-        np.multiply(self.stiffness, e, out=h)
-        np.multiply(d, ve, out=self._tmp6)
-        h += self._tmp6
+        impedance_wrench(self.stiffness, self.damping, self.critical, self.cfg.damping_ratio,
+                         lam_inv, e, ve, self._d, self._tmp6, h)
         np.matmul(h, jac, out=out)  # J^T h
         out += bias
         np.multiply(self.joint_damping, qd, out=self._tmp7)

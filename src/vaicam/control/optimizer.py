@@ -338,9 +338,8 @@ class ResidualOptimizer:
         gl = self._grid_list
         for j, i in enumerate(cand):
             z[j] = gl[i] + x_f
-        self._predict(state, z[:k], self._mean, self._spread)
+        values, offset, abs_err, extra = self._force_terms(k, state, f_ref)
         self.n_evals += k
-        self.n_predictor_calls += 1
         ar2 = self._alpha_r2_list
         beta = self._beta
         hv = self._h_list
@@ -348,11 +347,14 @@ class ResidualOptimizer:
         b_i = self._b_i
         b_j = -1
         total = 0.0
-        for j, f_hat in enumerate(self._mean[:k].tolist()):
+        for j, v in enumerate(values):
             i = cand[j]
-            h = f_hat - f_ref
+            h = v - offset
             hv[i] = h
-            c = abs(h) + (ar2[i] + beta * abs(gl[i] - kink_m))
+            c = (abs(h) if abs_err is None else abs_err[j]) + (
+                ar2[i] + beta * abs(gl[i] - kink_m))
+            if extra is not None:
+                c += extra[j]
             total += c
             if c < b_cost or (c == b_cost and i < b_i):
                 b_cost = c
@@ -366,6 +368,18 @@ class ResidualOptimizer:
             self._b_mean = float(self._mean[b_j])
             self._b_spread = float(self._spread[b_j])
         return True
+
+    def _force_terms(self, k: int, state: np.ndarray, f_ref: float):
+        """Predict the candidate setpoints ``self._z[:k]`` into ``_mean`` / ``_spread``.
+
+        Returns ``(values, offset, abs_err, extra)`` as plain-float lists (or None) for
+        :meth:`_eval`: ``h = values[j] - offset`` is the signed force error the search
+        brackets roots of, the force term of the cost is ``|h|`` (or ``abs_err[j]``),
+        and ``extra[j]`` is added to the cost. Subclasses (VAICAM+) change the terms.
+        """
+        self._predict(state, self._z[:k], self._mean, self._spread)
+        self.n_predictor_calls += 1
+        return self._mean[:k].tolist(), f_ref, None, None
 
     def _window(self, p: float, sid: int, out: list[int]) -> None:
         """Queue the unevaluated grid points ``floor(p) - 1 .. floor(p) + 2`` (p >= 0)."""

@@ -265,14 +265,23 @@ class VaicamPlusOptimizer(ResidualOptimizer):
         self._i_prev = min(max(int(i), 0), self._n - 1)
 
     # ------------------------------------------------------------ evaluation
-    def _force_terms(self, cand_k: int, state: np.ndarray, f_ref: float) -> None:
-        """Fill ``_mean``/``_spread`` (one step) and ``_herr``/``_aerr`` for ``z[:k]``."""
-        k = cand_k
-        z = self._z[:k]
+    def _force_terms(self, k: int, state: np.ndarray, f_ref: float):
+        """:meth:`ResidualOptimizer._force_terms` with the spread term and the lookahead:
+        one step fills ``_mean``/``_spread``; with H > 1 the force term is the rolled
+        ``_aerr`` and the signed error ``_herr``."""
         if self._H == 1:
-            self._predict(state, z, self._mean, self._spread)
-            self.n_predictor_calls += 1
-            return
+            values, offset, abs_err, _ = super()._force_terms(k, state, f_ref)
+        else:
+            self._roll(k, state, f_ref)
+            values, offset, abs_err = self._herr[:k].tolist(), 0.0, self._aerr[:k].tolist()
+        lam = self._lam
+        extra = [lam * s for s in self._spread[:k].tolist()] if lam != 0.0 else None
+        return values, offset, abs_err, extra
+
+    def _roll(self, k: int, state: np.ndarray, f_ref: float) -> None:
+        """H-step rollout of ``z[:k]``: ``_mean``/``_spread`` of the first step, the mean
+        (or terminal) signed and absolute force errors into ``_herr``/``_aerr``."""
+        z = self._z[:k]
         S, D, sp = self._S[:k], self._D[:k], self._sp_roll
         fi = self._fi
         S[:] = state
@@ -297,60 +306,6 @@ class VaicamPlusOptimizer(ResidualOptimizer):
         if not self._terminal:
             np.multiply(herr, 1.0 / H, out=herr)
             np.multiply(aerr, 1.0 / H, out=aerr)
-
-    def _eval(self, cand: list[int], state: np.ndarray, x_f: float, f_ref: float,
-              kink_m: float) -> bool:
-        """:meth:`ResidualOptimizer._eval` with the spread term and the lookahead."""
-        k = len(cand)
-        z = self._z
-        gl = self._grid_list
-        for j, i in enumerate(cand):
-            z[j] = gl[i] + x_f
-        self._force_terms(k, state, f_ref)
-        self.n_evals += k
-        ar2 = self._alpha_r2_list
-        beta = self._beta
-        lam = self._lam
-        hv = self._h_list
-        b_cost = self._b_cost
-        b_i = self._b_i
-        b_j = -1
-        total = 0.0
-        sp = self._spread[:k].tolist()
-        if self._H == 1:
-            hs = self._mean[:k].tolist()
-            for j, f_hat in enumerate(hs):
-                i = cand[j]
-                h = f_hat - f_ref
-                hv[i] = h
-                c = abs(h) + (ar2[i] + beta * abs(gl[i] - kink_m))
-                if lam != 0.0:
-                    c += lam * sp[j]
-                total += c
-                if c < b_cost or (c == b_cost and i < b_i):
-                    b_cost = c
-                    b_i = i
-                    b_j = j
-        else:
-            hs = self._herr[:k].tolist()
-            aes = self._aerr[:k].tolist()
-            for j, h in enumerate(hs):
-                i = cand[j]
-                hv[i] = h
-                c = aes[j] + (ar2[i] + beta * abs(gl[i] - kink_m)) + lam * sp[j]
-                total += c
-                if c < b_cost or (c == b_cost and i < b_i):
-                    b_cost = c
-                    b_i = i
-                    b_j = j
-        if not math.isfinite(total):
-            return False
-        if b_j >= 0:
-            self._b_i = b_i
-            self._b_cost = b_cost
-            self._b_mean = float(self._mean[b_j])
-            self._b_spread = float(self._spread[b_j])
-        return True
 
     def _search_dense(self, state: np.ndarray, x_f: float, f_ref: float,
                       omega: np.ndarray) -> bool:

@@ -50,7 +50,7 @@ def run_groups_longest_first(tasks: list[tuple], cost, desc: str, workers, progr
     return [r for g in grouped for r in g]
 
 
-def _sim_seconds(plan_ds: list[dict[str, Any]]) -> float:
+def sim_seconds(plan_ds: list[dict[str, Any]]) -> float:
     """Simulated line time of a group of test plans [s] (what its task costs)."""
     return sum(p["params"].get("length_m", 0.0) / max(p["params"].get("speed_mps", 1.0), 1e-6)
                for p in plan_ds)
@@ -221,7 +221,7 @@ def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: s
                           [p.name == trace_plan for p in grp]))
             index.extend((ctrl, p) for p in grp)
     # Longest groups first (the 0.01 m/s lines take 120 s each): balances the workers.
-    results = run_groups_longest_first(tasks, lambda t: _sim_seconds(t[0]), "experiment II",
+    results = run_groups_longest_first(tasks, lambda t: sim_seconds(t[0]), "experiment II",
                                        workers, progress, executor)
     if dfc_results is not None:
         index = [("dfc", p) for p in plans] + index

@@ -138,9 +138,9 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConf
     collected and trained under OUT); ``surfaces``: a subset of :data:`EXT_SURFACES`.
     """
     from vaicam.experiments.experiment_control import (
-        _sim_seconds,
         lockstep_groups,
         run_groups_longest_first,
+        sim_seconds,
     )
 
     out = Path(out_dir)
@@ -174,7 +174,7 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConf
     # The bound's and the model controllers' groups are the long ones: start them first.
     weight = {"bound": 10.0, "dfc": 1.0, "hybrid": 1.0}
     results = run_groups_longest_first(
-        tasks, lambda t: weight.get(t[2], 3.0) * _sim_seconds(t[0]), "experiment III",
+        tasks, lambda t: weight.get(t[2], 3.0) * sim_seconds(t[0]), "experiment III",
         workers, progress, executor)
     ext = summarize(index, results, controllers, surfaces, EXT_SIZES[profile].speeds)
     ext["profile"] = profile
