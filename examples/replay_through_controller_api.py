@@ -6,7 +6,7 @@
 
 Every recorded 1 kHz row plays the part of one cycle of a robot driver: the tip
 position and velocity, and the measured normal force as a wrench, go into
-:class:`vaicam.ecosystem.robot_api.VaicamRobotController` together with the
+:class:`vaicam.control.robot.VaicamRobotController` together with the
 recorded force reference. The z setpoints it commands are compared with the
 ``z_cmd_m`` column of the simulated run: the controller API is the same code as
 the simulation's control path, so they agree exactly (the script exits 1 if not).
@@ -27,7 +27,7 @@ import numpy as np
 
 from vaicam.config import load_config_file
 from vaicam.data.episodes import read_episode
-from vaicam.ecosystem.robot_api import VaicamRobotController
+from vaicam.control.robot import VaicamRobotController
 
 
 def replay(run_dir: str | Path, model_dir: str | Path | None = None) -> dict:

@@ -5,9 +5,9 @@ import numpy as np
 from vaicam.config import default_config
 from vaicam.control.impedance import CartesianImpedance
 from vaicam.control.safety import SafetyLayer
-from vaicam.experiments.episode import start_configuration
 from vaicam.plant import panda_model as pm
 from vaicam.plant.plant import Plant
+from vaicam.rollout.episode import start_configuration
 
 
 def impedance_loop(pos_des_fn, steps, start=(0.45, 0.0, 0.30), cfg=None):
@@ -55,11 +55,36 @@ def train_tiny_dma(root, epochs=2, max_train_transitions=3000):
     """A DMA ensemble of the paper's architecture trained for seconds on quick data;
     returns its model folder (``root/model``)."""
     from vaicam.config import override
-    from vaicam.data.collect import collect
     from vaicam.ma.pipeline import train_model
+    from vaicam.rollout.collect import collect
 
     collect("dma", "quick", root / "data", workers=1, progress=False)
     cfg = override(default_config(), "ensemble", epochs=epochs,
                    max_train_transitions=max_train_transitions)
     train_model(root / "data", "dma", root / "model", cfg=cfg, progress=False)
     return root / "model"
+
+
+def replay_residuals(columns, optimizer, layout):
+    """Replay an episode's logged controller inputs through a fresh ``optimizer``.
+
+    Over the contact steps (phases SETTLE and LINE) up to the first fallback or held
+    reading, the optimizer is stepped with the logged state (the layout's columns),
+    DFC output and force reference. Returns ``(logged, replayed)`` residuals: equal
+    when the episode's controller assembled the model state, called the optimizer
+    and applied its choice as documented.
+    """
+    from vaicam.control.phases import LINE, SETTLE
+
+    c = columns
+    rows = np.flatnonzero((c["phase"] == SETTLE) | (c["phase"] == LINE))
+    bad = np.flatnonzero(c["fallback"][rows] | c["sensor_hold"][rows])
+    rows = rows[:bad[0]] if bad.size else rows
+    optimizer.reset()
+    state = np.zeros(layout.n_state)
+    replayed = np.empty(rows.size)
+    for i, k in enumerate(rows):
+        for j, name in enumerate(layout.state_columns):
+            state[j] = c[name][k]
+        replayed[i] = optimizer.step(state, c["x_f_m"][k], c["f_ref_n"][k])
+    return c["residual_m"][rows], replayed

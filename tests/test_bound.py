@@ -7,10 +7,10 @@ import pytest
 
 from vaicam.config import from_dict
 from vaicam.control.bound import PerfectModelPredictor
+from vaicam.control.builders import make_residual_controller
 from vaicam.control.optimizer import ResidualOptimizer
 from vaicam.errors import VaicamError
-from vaicam.experiments.controllers import make_residual_controller
-from vaicam.experiments.episode import run_episode
+from vaicam.rollout.episode import run_episode
 
 
 class _Recording(ResidualOptimizer):

@@ -1,11 +1,13 @@
-"""Sliding contact behaves physically (SPEC.md section 2): f_t/f_n = mu, no chatter, no loss."""
+"""Sliding contact behaves physically (docs/design.md section 5): friction mu f_n against the
+motion, no chatter, no loss of contact, no spurious force at rest."""
 
 import numpy as np
 import pytest
 
 from vaicam.config import default_config, override
-from vaicam.experiments.episode import run_episode
+from vaicam.control.phases import LINE
 from vaicam.plant.contact import coulomb_force
+from vaicam.rollout.episode import build_position_reference, run_episode
 
 LINES = {0.01: 0.03, 0.1: 0.3, 0.5: 1.2}  # speed -> line length (>= 3 s of sliding)
 
@@ -20,11 +22,44 @@ def sliding_runs():
     return out
 
 
+def _reference_along(res, cfg):
+    """The line reference (y, ydot) at every LINE period of an episode."""
+    c = res.columns
+    line = c["phase"] == LINE
+    t = c["t_s"][line] - c["t_s"][line][0]
+    ref = build_position_reference(cfg)
+    pos, vel = np.zeros(2), np.zeros(2)
+    y, v = np.empty(t.size), np.empty(t.size)
+    for i, tau in enumerate(t):
+        ref.eval(tau, pos, vel)
+        y[i], v[i] = pos[1], vel[1]
+    return line, y, v
+
+
 @pytest.mark.parametrize("speed", list(LINES))
-def test_friction_ratio_is_mu_while_sliding(sliding_runs, speed):
-    m = sliding_runs[speed].metrics
-    assert m["sliding_steps"] > 1000
-    assert m["ft_ratio_mean"] == pytest.approx(0.2, rel=0.05)
+def test_friction_lags_the_tip_by_mu_fn_over_the_stiffness(sliding_runs, speed):
+    """Independent of how friction is imposed: at constant sliding speed the impedance
+    spring must hold the friction force, so the tip lags its reference along the line
+    by mu f_n / K_d (behind it: the force opposes the motion)."""
+    res = sliding_runs[speed]
+    c, cfg = res.columns, res.config
+    line, y_ref, v_ref = _reference_along(res, cfg)
+    steady = np.abs(v_ref - speed) < 1e-12          # the constant-speed part of the line
+    assert steady.sum() > 1000
+    lag = (y_ref - c["y_m"][line])[steady].mean()
+    expected = cfg.plant.friction_mu * c["f_z_true_n"][line][steady].mean() / \
+        cfg.impedance.k_trans_npm
+    assert lag == pytest.approx(expected, rel=0.1)
+    assert res.metrics["ft_ratio_mean"] == pytest.approx(0.2, rel=0.05)   # the F/T reading
+
+
+def test_no_tangential_force_and_no_creep_at_rest():
+    cfg = override(default_config(), "episode", speed_mps=0.0, static_duration_s=1.0,
+                   force_mean_n=10.0, force_amp_n=0.0)
+    c = run_episode(cfg).columns
+    line = c["phase"] == LINE
+    assert np.abs(c["f_t_n"][line]).max() < 0.05
+    assert np.ptp(c["y_m"][line]) < 1e-5 and np.ptp(c["x_m"][line]) < 1e-5
 
 
 @pytest.mark.parametrize("speed", list(LINES))
@@ -37,7 +72,7 @@ def test_no_loss_of_contact_at_constant_reference(sliding_runs, speed):
 @pytest.mark.parametrize("speed", list(LINES))
 def test_no_normal_force_chatter_above_50hz(sliding_runs, speed):
     c = sliding_runs[speed].columns
-    sliding = (c["phase"] == 2) & (c["v_tan_mps"] > 0.9 * speed)
+    sliding = (c["phase"] == LINE) & (c["v_tan_mps"] > 0.9 * speed)
     f = c["f_z_true_n"][sliding]
     assert f.size > 1000
     spec = np.fft.rfft(f - f.mean())

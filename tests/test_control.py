@@ -9,9 +9,10 @@ from helpers import impedance_loop
 from vaicam.config import SafetyConfig, default_config, override
 from vaicam.control.dfc import DirectForceController
 from vaicam.control.impedance import rotation_error
+from vaicam.control.phases import LINE, STOP
 from vaicam.control.safety import SafetyLayer
-from vaicam.experiments.episode import run_episode
 from vaicam.references import StaticWaypoint
+from vaicam.rollout.episode import run_episode
 
 
 def test_free_space_step_matches_second_order_model():
@@ -57,7 +58,7 @@ def test_dfc_force_step_time_constant():
     res = run_episode(cfg, position_ref=StaticWaypoint(0.45, 0.0, 2.5),
                       force_ref=_StepForce(10.0, 15.0, t_step))
     c = res.columns
-    seg = c["phase"] == 2
+    seg = c["phase"] == LINE
     t = c["t_s"][seg] - c["t_s"][seg][0]
     f = c["f_z_n"][seg]
     f0 = f[(t > t_step - 0.1) & (t < t_step)].mean()
@@ -78,8 +79,13 @@ def test_dfc_sign_and_anti_windup():
         dfc.step(10.0, 0.0)
     assert dfc.integral_m == pytest.approx(cfg.integral_limit_m)
     assert dfc.saturated
+    z_sat = dfc.step(10.0, 0.0)
     z_back = dfc.step(0.0, 10.0)  # unwinds at once once the error changes sign
-    assert dfc.integral_m < cfg.integral_limit_m and z_back > 0.1 - cfg.integral_limit_m - 1e-3
+    # Anti-windup: the integral was held at the limit (not beyond it), so the first
+    # period with the opposite error already lifts the setpoint by ki * |dh| * dt.
+    unwind = cfg.ki_mpns * 10.0 * 0.001
+    assert dfc.integral_m == pytest.approx(cfg.integral_limit_m - unwind, rel=0, abs=1e-15)
+    assert z_back - z_sat == pytest.approx(unwind + cfg.kp_mpn * 20.0, rel=1e-9)
 
 
 def test_safety_layer_clamps_rate_and_saturation_and_rejects_nonfinite():
@@ -119,5 +125,5 @@ def test_force_limit_ends_the_episode_safely():
     res = run_episode(cfg, position_ref=StaticWaypoint(0.45, 0.0, 1.0))
     assert res.metrics["status"] == "force_limit_stop"
     c = res.columns
-    assert c["phase"][-1] == 3
+    assert c["phase"][-1] == STOP
     assert c["f_z_true_n"][-1] < 1.0  # retracted: no longer pressing

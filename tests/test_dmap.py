@@ -3,15 +3,16 @@ the controller's state vector, and the dma_surf data protocol."""
 
 import numpy as np
 import pytest
+from helpers import replay_residuals
 
 from vaicam.config import default_config, override
 from vaicam.control.force_controller import ForceTrackingController
-from vaicam.data.collect import episode_config
 from vaicam.data.protocols import plan_protocol
 from vaicam.errors import CheckpointError
 from vaicam.ma.layouts import DMAP, LAYOUTS, get_layout
 from vaicam.ma.transitions import build_transitions
-from vaicam.plant.surfaces import TRAINING_SURFACES, UNSEEN_SURFACES
+from vaicam.rollout.plans import episode_config
+from vaicam.surfaces import TRAINING_SURFACES, UNSEEN_SURFACES
 
 
 def test_layout():
@@ -94,8 +95,8 @@ def test_dma_surf_protocol_uses_only_training_surfaces():
 @pytest.fixture(scope="module")
 def tiny_dmap(tmp_path_factory):
     """Quick dma_surf data and a DMA-P ensemble of the paper's architecture trained for seconds."""
-    from vaicam.data.collect import collect
     from vaicam.ma.pipeline import train_model
+    from vaicam.rollout.collect import collect
 
     root = tmp_path_factory.mktemp("dmap")
     collect("dma_surf", "quick", root / "data", workers=1, progress=False)
@@ -135,9 +136,9 @@ def test_cli_train_state_dmap(tiny_dmap):
 
 def test_dmap_model_closes_the_loop_on_a_varied_surface(tiny_dmap):
     from vaicam.control.optimizer import ResidualOptimizer
-    from vaicam.experiments.episode import run_episode
     from vaicam.ma.checkpoint import load_checkpoint
     from vaicam.ma.predictor import FastEnsemblePredictor
+    from vaicam.rollout.episode import run_episode
 
     model = load_checkpoint(tiny_dmap / "model", expected_layout="dmap")
     cfg = override(default_config(), "episode", controller="vaicam", speed_mps=0.2,
@@ -146,4 +147,9 @@ def test_dmap_model_closes_the_loop_on_a_varied_surface(tiny_dmap):
     opt = ResidualOptimizer(cfg.optimizer, FastEnsemblePredictor(model))
     res = run_episode(cfg, optimizer=opt, layout=DMAP)
     assert res.metrics["status"] == "completed"
-    assert np.all(np.abs(res.columns["residual_m"]) <= cfg.optimizer.rho_m + 1e-12)
+    # The DMA-P state the controller fed the model includes the position along the path:
+    # a fresh optimizer replayed on the logged (z, zdot, v, y, f_z) chooses the same.
+    logged, replayed = replay_residuals(
+        res.columns, ResidualOptimizer(cfg.optimizer, FastEnsemblePredictor(model)), DMAP)
+    assert logged.size > 100
+    np.testing.assert_array_equal(logged, replayed)

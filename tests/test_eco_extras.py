@@ -5,8 +5,8 @@ import sys
 
 import pytest
 
-from vaicam.ecosystem import require
 from vaicam.errors import MissingExtraError
+from vaicam.extras import require
 
 
 def test_require_names_the_extra():

@@ -12,10 +12,11 @@ gym = pytest.importorskip("gymnasium", reason="needs the 'gym' extra: pip instal
 
 import vaicam.ecosystem  # noqa: E402,F401 - registers the env
 from vaicam.config import default_config, override  # noqa: E402
+from vaicam.control.phases import LINE, SETTLE, STOP  # noqa: E402
 from vaicam.ecosystem import ENV_ID  # noqa: E402
 from vaicam.ecosystem.gym_env import OBS_NAMES, ForceTrackingEnv  # noqa: E402
 from vaicam.errors import ConfigError  # noqa: E402
-from vaicam.experiments.episode import run_episode  # noqa: E402
+from vaicam.rollout.episode import run_episode  # noqa: E402
 
 # A short test-style line (0.2 m/s, 0.15 m) with a short settle: ~1.6 k steps.
 OPTS = dict(speed_mps=0.2, length_m=0.15, force_mean_n=10.0, force_amp_n=3.0,
@@ -79,7 +80,7 @@ def test_observation_reward_and_info():
     np.testing.assert_allclose(rewards, -np.abs(obs[1:, 4] - obs[1:, 3]))
     assert all(i["reward_force"] == r for i, r in zip(infos[1:], rewards, strict=True))
     assert {"force_error_n", "f_z_true_n", "x_f_m", "z_cmd_m", "phase"} <= set(infos[1])
-    assert infos[0]["phase"] == 1  # act_from='contact': the agent starts at contact
+    assert infos[0]["phase"] == SETTLE  # act_from='contact': the agent starts at contact
     env.close()
 
 
@@ -89,11 +90,11 @@ def test_residual_acts_and_act_from_line():
     rho = BASE.optimizer.rho_m
     obs1, _, infos, _, _ = _rollout(env, -10.0)  # clipped to -rho: press harder
     assert infos[1]["residual_m"] == -rho
-    assert infos[0]["phase"] == 2
+    assert infos[0]["phase"] == LINE
     n = min(len(obs0), len(obs1))
     assert np.mean(obs1[100:n, 3]) > np.mean(obs0[100:n, 3]) + 1.0
     cols = env.episode_columns()
-    line = cols["phase"] == 2
+    line = cols["phase"] == LINE
     np.testing.assert_allclose(cols["z_cmd_m"][line][1:], cols["x_f_m"][line][1:] - rho)
     env.close()
 
@@ -123,7 +124,7 @@ def test_safety_stop_terminates():
     _, _, infos, term, trunc = _rollout(env, 0.0, dict(OPTS, force_mean_n=11.0))
     assert term and not trunc
     assert infos[-1]["status"] == "force_limit_stop"
-    assert infos[-1]["phase"] == 3
+    assert infos[-1]["phase"] == STOP
     env.close()
 
 

@@ -13,8 +13,8 @@ from helpers import simulate_short_dfc  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 
+from vaicam import cli  # noqa: E402
 from vaicam.data.episodes import read_episode  # noqa: E402
-from vaicam.ecosystem import cli_commands  # noqa: E402
 from vaicam.ecosystem.mcap_trace import (  # noqa: E402
     TOPIC_POSE,
     TOPIC_WRENCH,
@@ -75,12 +75,12 @@ def test_trace_counts_and_values(episode, tmp_path):
 
 def test_rate_and_cli(episode, tmp_path, capsys):
     out = tmp_path / "t100.mcap"
-    assert cli_commands.main(["export-trace", "--episode", str(episode), "--out", str(out),
+    assert cli.main(["export-trace", "--episode", str(episode), "--out", str(out),
                               "--rate", "100"]) == 0
     assert "messages on 3 topics" in capsys.readouterr().out
     msgs, _, _, _ = _read(out)
     t = np.array([m[0] for m in msgs[TOPIC_WRENCH]]) * 1e-9
     np.testing.assert_allclose(np.diff(t), 0.01, atol=1.5e-3)
-    assert cli_commands.main(["export-trace", "--episode", str(tmp_path / "none"),
+    assert cli.main(["export-trace", "--episode", str(tmp_path / "none"),
                               "--out", str(out)]) == 2
     assert "no episode at" in capsys.readouterr().err

@@ -13,7 +13,7 @@ import torch  # noqa: E402
 from helpers import train_tiny_dma  # noqa: E402
 
 import vaicam  # noqa: E402
-from vaicam.ecosystem import cli_commands  # noqa: E402
+from vaicam import cli  # noqa: E402
 from vaicam.ecosystem.onnx_export import (  # noqa: E402
     INPUT_NAME,
     OUTPUT_NAMES,
@@ -100,7 +100,7 @@ def test_onnx_predictor_matches_the_fast_predictor(trained):
 
 
 def test_robot_controller_from_onnx(trained):
-    from vaicam.ecosystem.robot_api import VaicamRobotController
+    from vaicam.control.robot import VaicamRobotController
 
     root, _ = trained
     api = VaicamRobotController.from_onnx(root / "dma.onnx")
@@ -123,7 +123,7 @@ def test_latency(trained):
 def test_cli_export(trained, tmp_path, capsys):
     root, _ = trained
     out = tmp_path / "m.onnx"
-    assert cli_commands.main(["export", "--model", str(root / "model"), "--format", "onnx",
+    assert cli.main(["export", "--model", str(root / "model"), "--format", "onnx",
                               "--out", str(out), "--latency", "5"]) == 0
     text = capsys.readouterr().out
     assert "max |diff|" in text and "latency, K=5" in text and out.is_file()
@@ -135,13 +135,13 @@ def test_errors(trained, tmp_path, monkeypatch, capsys):
     bad.write_bytes(b"not an onnx file")
     with pytest.raises(CheckpointError, match="cannot be loaded"):
         OnnxForcePredictor(bad)
-    assert cli_commands.main(["export", "--model", str(tmp_path / "nope"), "--out",
+    assert cli.main(["export", "--model", str(tmp_path / "nope"), "--out",
                               str(tmp_path / "x.onnx")]) == 2
     assert "model folder not found" in capsys.readouterr().err
     monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if not installed
     with pytest.raises(MissingExtraError, match=r"pip install 'vaicam\[onnx\]'"):
         export_onnx(root / "model", tmp_path / "y.onnx")
-    assert cli_commands.main(["export", "--model", str(root / "model"), "--out",
+    assert cli.main(["export", "--model", str(root / "model"), "--out",
                               str(tmp_path / "y.onnx")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "'onnx' extra" in err

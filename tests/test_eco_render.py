@@ -22,7 +22,7 @@ def _fresh_env():
 
 
 def _vaicam(*args, timeout=240):
-    return subprocess.run([sys.executable, "-m", "vaicam.ecosystem.cli_commands", *args],
+    return subprocess.run([sys.executable, "-m", "vaicam.cli", *args],
                           env=_fresh_env(), capture_output=True, text=True, timeout=timeout)
 
 

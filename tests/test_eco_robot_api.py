@@ -16,7 +16,7 @@ from helpers import train_tiny_dma
 
 from vaicam import cli
 from vaicam.config import to_dict
-from vaicam.ecosystem.robot_api import ExternalResidual, VaicamRobotController
+from vaicam.control.robot import ExternalResidual, VaicamRobotController
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "replay_through_controller_api.py"
@@ -96,7 +96,7 @@ class _Block:
             raise ImportError("mujoco blocked for this test")
 sys.meta_path.insert(0, _Block())
 import numpy as np
-from vaicam.ecosystem.robot_api import VaicamRobotController
+from vaicam.control.robot import VaicamRobotController
 rng = np.random.default_rng(0)
 a = rng.normal(size=(7, 7))
 mass = a @ a.T + 7 * np.eye(7)

@@ -5,9 +5,9 @@ import json
 import pytest
 
 from vaicam.config import default_config, override
-from vaicam.data.collect import collect
 from vaicam.data.episodes import load_dataset
-from vaicam.experiments.runner import get_executor
+from vaicam.rollout.collect import collect
+from vaicam.runner import get_executor
 
 pytestmark = pytest.mark.slow
 

@@ -104,7 +104,8 @@ def test_quick_extensions_end_to_end_and_resume(tmp_path):
 
 
 def test_dfc_gain_sweep_structure_and_the_stronger_integral_tracks_better():
-    from vaicam.experiments.dfc_gain import dfc_gain_sweep, main, to_markdown
+    from vaicam import cli
+    from vaicam.experiments.dfc_gain import dfc_gain_sweep, to_markdown
 
     r = dfc_gain_sweep(None, factors=(1.0, 8.0), speeds=(0.3,), n_per_speed=1,
                        max_duration_s=1.0)
@@ -113,4 +114,4 @@ def test_dfc_gain_sweep_structure_and_the_stronger_integral_tracks_better():
     assert r["rmse_n"]["dfc ki x8"][0] < r["rmse_n"]["dfc ki x1"][0]
     assert "| dfc ki x8 |" in to_markdown(r)
     with pytest.raises(SystemExit):
-        main(["--bogus"])
+        cli.main(["dfc-gain", "--bogus"])

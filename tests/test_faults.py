@@ -9,25 +9,23 @@ import numpy as np
 import pytest
 
 from vaicam import cli
+from vaicam.cli.common import add_fault_argument
 from vaicam.config import default_config, from_dict, override, to_dict
 from vaicam.control.analytic_model import SpringForcePredictor
 from vaicam.control.optimizer import ResidualOptimizer
+from vaicam.control.phases import LINE, STOP
 from vaicam.control.supervisor import INVARIANTS
-from vaicam.experiments.episode import run_episode
-from vaicam.experiments.faults import (
-    CAMPAIGN,
+from vaicam.experiments.campaign import CAMPAIGN, run_campaign, run_case
+from vaicam.ma.layouts import DMA
+from vaicam.plant.plant import Plant
+from vaicam.rollout.episode import run_episode
+from vaicam.rollout.faults import (
     FAULT_KINDS,
     FaultSpec,
     FaultSpecError,
-    add_fault_argument,
     parse_fault,
-    register,
-    run_campaign,
-    run_case,
 )
-from vaicam.experiments.runner import run_tasks
-from vaicam.ma.layouts import DMA
-from vaicam.plant.plant import Plant
+from vaicam.runner import run_tasks
 
 NO_VIOLATION = dict.fromkeys(INVARIANTS, 0)
 #: Training config of the campaign's models in these tests: tiny and quick.
@@ -110,7 +108,7 @@ def _window(res):
 
 def test_sensor_faults_on_the_dfc_are_held_and_reported_at_onset():
     base = _run(None)
-    line0 = int(np.flatnonzero(base.columns["phase"] == 2)[0])
+    line0 = int(np.flatnonzero(base.columns["phase"] == LINE)[0])
     for spec, kind, held in (("dropout:start=0.5,steps=100", "force_nonfinite", 100),
                              ("nan_force:start=0.5,value=inf", "force_nonfinite", 1),
                              ("nan_state:start=0.5,steps=5", "state_nonfinite", 5),
@@ -138,7 +136,7 @@ def test_frozen_sensor_is_detected_then_stops_the_episode_safely():
     stale = cfg.safety.supervisor.stale_steps
     assert m["faults_detected"]["force_stale"] == 1 and m["faults_detected"]["sensor_timeout"] == 1
     assert m["time_to_fallback_ms"] == stale - 2   # the pre-fault reading repeats stale-1 times
-    assert m["status"] == "sensor_fault_stop" and res.columns["phase"][-1] == 3
+    assert m["status"] == "sensor_fault_stop" and res.columns["phase"][-1] == STOP
     assert m["invariant_violations"] == NO_VIOLATION
     assert res.columns["f_z_true_n"][-1] < 1.0                       # retracted
 
@@ -151,7 +149,7 @@ def test_a_real_impact_trips_the_force_limit_even_while_rejected_as_a_jump():
     assert m["status"] == "force_limit_stop" and m["faults_detected"]["force_limit"] == 1
     assert m["time_to_fallback_ms"] == 0.0 and m["invariant_violations"] == NO_VIOLATION
     k0, _ = _window(res)
-    assert res.columns["phase"][k0] == 2 and res.columns["phase"][k0 + 1] == 3
+    assert res.columns["phase"][k0] == LINE and res.columns["phase"][k0 + 1] == STOP
 
 
 def test_surface_drop_is_recovered_without_an_impact_and_the_table_restored():
@@ -264,8 +262,6 @@ def test_campaign_writes_cases_and_every_case_survives(campaign):
 
 def test_campaign_cli_reuses_models_and_reports(campaign, capsys, monkeypatch):
     out, _ = campaign
-    if register not in cli._EXTRA_COMMANDS:
-        monkeypatch.setattr(cli, "_EXTRA_COMMANDS", [*cli._EXTRA_COMMANDS, register])
     dest = out / "cli"
     rc = cli.main(["faults", "--out", str(dest), "--sma", str(out / "models" / "sma"),
                    "--dma", str(out / "models" / "dma"), "--fault", "spike:value=-50",

@@ -15,11 +15,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from vaicam.config import default_config
-from vaicam.data.collect import collect
 from vaicam.io import sha256_file
 from vaicam.ma.checkpoint import save_checkpoint
 from vaicam.ma.ensemble import BatchedEnsemble
 from vaicam.ma.layouts import SMA
+from vaicam.rollout.collect import collect
 
 #: Keeps subprocess runs short: tiny ensembles, short static episodes.
 TINY = {"ensemble": {"hidden": [8], "members": 2, "epochs": 1},

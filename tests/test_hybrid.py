@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from vaicam.config import default_config, from_dict
+from vaicam.control.builders import make_residual_controller
 from vaicam.control.hybrid import HybridForceImpedance
+from vaicam.control.phases import LINE
 from vaicam.control.safety import SafetyLayer
 from vaicam.errors import ConfigError
-from vaicam.experiments.controllers import make_residual_controller
-from vaicam.experiments.episode import run_episode
 from vaicam.references import SineForce
+from vaicam.rollout.episode import run_episode
 
 
 def _slow_line(**hybrid):
@@ -29,7 +30,7 @@ def test_tracks_a_constant_10n_on_a_slow_line_within_the_invariants():
     assert m["rmse_n"] < 0.2                      # measured reading, 0.05 N sensor noise
     assert m["rmse_true_n"] < 0.2
     assert m["contact_lost_steps"] == 0 and m["contact_recoveries"] == 0
-    seg = res.columns["phase"] == 2
+    seg = res.columns["phase"] == LINE
     assert np.all(np.abs(res.columns["f_z_true_n"][seg] - 10.0) < 1.0)
 
 
@@ -37,7 +38,7 @@ def test_make_residual_controller_has_no_optimizer_for_hybrid():
     cfg = _slow_line()
     assert make_residual_controller(cfg, None) == (None, None)
     with pytest.raises(ConfigError, match="no residual optimizer"):
-        from vaicam.experiments.controllers import loop_extensions
+        from vaicam.control.builders import loop_extensions
 
         loop_extensions(cfg, object(), None)
 
@@ -58,8 +59,8 @@ def test_config_validation(section, fragment):
 
 
 def _law_inputs():
-    from vaicam.experiments.episode import start_configuration
     from vaicam.plant.plant import Plant
+    from vaicam.rollout.episode import start_configuration
 
     cfg = default_config()
     plant = Plant(cfg.plant)

@@ -9,11 +9,11 @@ from vaicam.config import default_config, override
 from vaicam.control.optimizer import ResidualOptimizer
 from vaicam.data.protocols import EpisodePlan
 from vaicam.errors import VaicamError
-from vaicam.experiments.episode import run_episode
 from vaicam.experiments.experiment_control import lockstep_groups
-from vaicam.experiments.lockstep import LockstepHub
 from vaicam.ma.layouts import DMA
 from vaicam.ma.predictor import MultiStatePredictor
+from vaicam.rollout.episode import run_episode
+from vaicam.rollout.lockstep import LockstepHub
 
 
 def test_multistate_predictor_matches_single_requests():

@@ -17,7 +17,8 @@ from vaicam.control.optimizer_plus import (
     VaicamPlusOptimizer,
 )
 from vaicam.errors import ConfigError
-from vaicam.ma.layouts import CONTROLLER_LAYOUT, DMA
+from vaicam.ma.layouts import DMA
+from vaicam.registry import layout_of
 
 RHO = 0.003
 K_NPM = 1700.0
@@ -73,7 +74,7 @@ def test_all_off_is_bit_identical_to_vaicam_in_a_replay(search, beta_mode):
 def test_defaults_leave_vaicam_bit_identical_on_a_short_episode():
     """The vaicam controller (ResidualOptimizer) is untouched by the new section, and
     VAICAM+ with every addition off reproduces it exactly (analytic stand-in model)."""
-    from vaicam.experiments.episode import run_episode
+    from vaicam.rollout.episode import run_episode
 
     cfg = from_dict({"dfc": {"settle_s": 0.2},
                      "episode": {"speed_mps": 0.2, "length_m": 0.06, "controller": "vaicam"}})
@@ -273,5 +274,5 @@ def test_configuration_is_validated_and_registered():
                             SpringForcePredictor(DMA))
     assert from_dict({"episode": {"controller": "vaicam_plus"}}).episode.controller == \
         "vaicam_plus"
-    assert CONTROLLER_LAYOUT["vaicam_plus"] == "dma"
+    assert layout_of("vaicam_plus") == "dma"
     assert default_config().optimizer_plus == OptimizerPlusConfig()

@@ -1,5 +1,7 @@
 """The shipped Panda model against Franka's published numbers and an independent library."""
 
+from importlib import metadata
+
 import mujoco
 import numpy as np
 import pytest
@@ -19,9 +21,21 @@ def arm():
 def test_total_mass_is_the_published_one(arm):
     model, _ = arm
     arm_mass = sum(model.body_mass[model.body(f"link{i}").id] for i in range(8))
-    assert arm_mass == pytest.approx(17.929, rel=0, abs=0.01) or arm_mass == pytest.approx(
-        pm.ARM_MASS_KG, abs=1e-6)
-    assert pm.ARM_MASS_KG == pytest.approx(16.692, abs=1e-3)  # sum of the identified inertials
+    # 16.692 kg: the identified link inertials (Franka / example-robot-data), links 0-7.
+    assert arm_mass == pytest.approx(16.692, abs=1e-3)
+
+
+def test_link_masses_match_example_robot_data():
+    """Each link's mass against an independent source: example-robot-data's panda.urdf."""
+    import xml.etree.ElementTree as ET
+
+    model = mujoco.MjModel.from_xml_string(pm.builtin_scene_xml(PlantConfig(tool_mass_kg=0.0)))
+    root = ET.fromstring(_panda_urdf_text())
+    urdf = {link.get("name"): float(link.find("inertial/mass").get("value"))
+            for link in root.findall("link") if link.find("inertial/mass") is not None}
+    for i in range(8):
+        assert model.body_mass[model.body(f"link{i}").id] == pytest.approx(
+            urdf[f"panda_link{i}"], abs=1e-6), f"link{i}"
 
 
 def test_home_pose_flange_position(arm):
@@ -71,8 +85,13 @@ def _pinocchio_model():
     """Pinocchio on example-robot-data's panda.urdf (an independent dynamics computation)."""
     pin = pytest.importorskip("pinocchio", reason="pinocchio not installed (pip install "
                               "'vaicam[pin]' to compare with an independent dynamics library)")
-    from importlib import metadata
+    text = _panda_urdf_text()
+    # The arm without the hand: cut the URDF before the hand is attached to the flange.
+    cut = text.index('<joint name="panda_hand_joint"')
+    return pin, pin.buildModelFromXML(text[:cut] + "</robot>\n")
 
+
+def _panda_urdf_text() -> str:
     try:
         dist = metadata.distribution("example-robot-data")
     except metadata.PackageNotFoundError:
@@ -80,10 +99,7 @@ def _pinocchio_model():
     urdf = [f for f in dist.files or [] if str(f).endswith("panda_description/urdf/panda.urdf")]
     if not urdf:
         pytest.skip("example-robot-data has no panda_description/urdf/panda.urdf")
-    text = open(urdf[0].locate()).read()
-    # The arm without the hand: cut the URDF before the hand is attached to the flange.
-    cut = text.index('<joint name="panda_hand_joint"')
-    return pin, pin.buildModelFromXML(text[:cut] + "</robot>\n")
+    return open(urdf[0].locate()).read()
 
 
 def test_mass_matrix_and_bias_match_pinocchio(arm):

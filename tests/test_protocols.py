@@ -40,8 +40,18 @@ def test_paper_dma_sweeps_the_test_speed_range():
     assert sorted(p.params["peak_speed_mps"] for p in val) == pytest.approx(TEST_SPEEDS_MPS)
     peaks = [2 * math.pi * p.params["freq_hz"] * p.params["amplitude_m"] for p in train]
     assert max(peaks) >= 0.5 and min(peaks) <= 0.2
-    for p in train:  # at least one full period: the speed sweeps 0 .. peak
-        assert p.params["duration_s"] * p.params["freq_hz"] >= 0.5
+    from vaicam.references import SineReference
+
+    pos, vel = np.zeros(2), np.zeros(2)
+    for p in train:  # within each episode the speed sweeps the whole range 0 .. peak
+        ref = SineReference(0.45, 0.0, p.params["amplitude_m"], p.params["freq_hz"],
+                            p.params["duration_s"])
+        speeds = []
+        for t in np.arange(0.0, ref.duration_s, 0.001):
+            ref.eval(t, pos, vel)
+            speeds.append(abs(vel[1]))
+        assert min(speeds) < 1e-3
+        assert max(speeds) >= 0.999 * p.params["peak_speed_mps"]
 
 
 def test_same_seed_same_plan_other_seed_other_plan():

@@ -1,4 +1,4 @@
-"""Parallel episode runner (vaicam.experiments.runner).
+"""Parallel episode runner (vaicam.runner).
 
 The worker functions live at module level: the ``spawn`` start method pickles
 them by reference and re-imports this module in each worker.
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from vaicam.errors import MissingExtraError, VaicamError
-from vaicam.experiments.runner import (
+from vaicam.runner import (
     Executor,
     LocalExecutor,
     TaskFailedError,

@@ -17,9 +17,9 @@ from vaicam.control.supervisor import (
     output_invariant_violations,
     survived,
 )
-from vaicam.experiments.episode import run_episode
 from vaicam.ma.layouts import DMA
 from vaicam.references import StaticWaypoint
+from vaicam.rollout.episode import run_episode
 
 DT = 0.001
 RHO = 0.003

@@ -1,4 +1,4 @@
-"""Configurable table surfaces (vaicam.plant.surfaces): the plant produces the configured
+"""Configurable table surfaces (vaicam.surfaces): the plant produces the configured
 stiffness and mu where they are configured, and the default table is unchanged."""
 
 import dataclasses
@@ -9,12 +9,14 @@ import pytest
 
 from vaicam.config import PlantConfig, default_config, from_dict, override
 from vaicam.control.impedance import CartesianImpedance
+from vaicam.control.phases import LINE
 from vaicam.control.safety import SafetyLayer
 from vaicam.errors import ConfigError
-from vaicam.experiments.episode import run_episode, start_configuration
 from vaicam.plant import panda_model as pm
 from vaicam.plant.plant import Plant
-from vaicam.plant.surfaces import (
+from vaicam.plant.surfaces import compile_surface, spring_solref
+from vaicam.rollout.episode import run_episode, start_configuration
+from vaicam.surfaces import (
     SURFACE_NAMES,
     SURFACES,
     TRAINING_SURFACES,
@@ -23,10 +25,9 @@ from vaicam.plant.surfaces import (
     Patch,
     Surface,
     get_surface,
-    spring_solref,
 )
 
-DEFAULT_TABLE_NPM = 5.165e6  # derived and measured (module docstring of vaicam.plant.surfaces)
+DEFAULT_TABLE_NPM = 5.165e6  # derived and measured (module docstring of vaicam.surfaces)
 
 
 def measured_stiffness(surface: str, y_m: float, depths_m=(0.006, 0.012), steps=1200):
@@ -98,7 +99,7 @@ def test_configured_mu_appears_while_sliding(pad_mu_line, y_m):
     c = pad_mu_line.columns
     assert pad_mu_line.metrics["status"] == "completed"
     assert pad_mu_line.metrics["contact_lost_steps"] == 0
-    sel = ((c["phase"] == 2) & (np.abs(c["y_m"] - y_m) < 0.04) & (c["v_tan_mps"] > 0.15)
+    sel = ((c["phase"] == LINE) & (np.abs(c["y_m"] - y_m) < 0.04) & (c["v_tan_mps"] > 0.15)
            & (c["f_z_true_n"] > 1.0))
     assert sel.sum() > 100
     ratio = float(np.mean(c["f_t_n"][sel] / c["f_z_true_n"][sel]))
@@ -148,7 +149,7 @@ def test_default_surface_is_the_previous_table_bit_for_bit():
 def test_uniform_wood_behaves_like_the_default_table():
     a = _short_episode(default_config())
     b = _short_episode(override(default_config(), "plant", surface="wood"))
-    fa, fb = a["f_z_true_n"][a["phase"] == 2], b["f_z_true_n"][b["phase"] == 2]
+    fa, fb = a["f_z_true_n"][a["phase"] == LINE], b["f_z_true_n"][b["phase"] == LINE]
     n = min(fa.size, fb.size)
     assert n > 1000
     diff = fa[:n] - fb[:n]
@@ -180,7 +181,7 @@ def test_registry():
 
 
 def test_profile_blends_edges_smoothly_and_keeps_interiors_exact():
-    prof = get_surface("pad").compile(0.2)
+    prof = compile_surface(get_surface("pad"), 0.2)
     ys = np.linspace(-0.6, 0.6, 2401)
     k = np.array([prof.spring_at(y)[0] for y in ys])
     assert np.all(k[np.abs(ys) < 0.12] == 5000.0)

@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
 from vaicam.errors import ConfigError
-from vaicam.plant.surfaces import SURFACE_NAMES
+from vaicam.registry import NAMES as CONTROLLER_NAMES
+from vaicam.surfaces import SURFACE_NAMES
 
 
 def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
@@ -50,7 +51,7 @@ class PlantConfig:
     friction_vs_mps: float = _f(0.002, lo=1e-5, hi=0.1, lo_open=True,
                                 doc="regularisation speed of the tanh Coulomb model")
     surface: str = _f("default", choices=SURFACE_NAMES,
-                      doc="named table surface (vaicam.plant.surfaces): stiffness and mu "
+                      doc="named table surface (vaicam.surfaces): stiffness and mu "
                           "along the path; 'default' = the table above, unchanged")
     contact_timeconst_s: float = _f(0.005, lo=0.002, hi=0.1,
                                     doc="MuJoCo solref time constant of the tip-table contact")
@@ -244,10 +245,8 @@ class EnsembleConfig:
 class EpisodeConfig:
     """One episode: which controller, which position and force references."""
 
-    controller: str = _f("dfc", choices=("dfc", "oracle", "vaicam", "vaicam_plus", "vaicam_p",
-                                         "bound", "hybrid"),
-                         doc="vaicam_p: VAICAM on a DMA-P model (tangential position in "
-                             "the state, layout 'dmap')")
+    controller: str = _f("dfc", choices=CONTROLLER_NAMES,
+                         doc="a controller of vaicam.registry (the table of every controller)")
     speed_mps: float = _f(0.1, lo=0.0, hi=1.0, doc="0 = static waypoint")
     length_m: float = _f(1.2, lo=0.0, hi=1.3, lo_open=True)
     accel_mps2: float = _f(1.0, lo=0.01, hi=13.0, doc="ramp acceleration of the line")

@@ -10,11 +10,14 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from vaicam.errors import VaicamError
 
@@ -76,3 +79,25 @@ def ensure_writable_dir(path: str | Path) -> Path:
     except OSError as exc:
         raise VaicamError(f"output folder {p} is not writable: {exc.strerror}") from None
     return p
+
+
+def jsonable(obj: Any) -> Any:
+    """Plain-JSON copy of ``obj``: non-finite floats become None (JSON has no NaN), numpy
+    scalars and arrays plain numbers and lists, tuples lists, paths and other objects strings."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if obj is None or isinstance(obj, str):
+        return obj
+    if isinstance(obj, Path):
+        return str(obj)
+    return str(obj)

@@ -27,9 +27,9 @@ applied), a safety stop (phase 3), and injected faults (the plant's reading,
 not the corrupted one, is predicted).
 
 The predictor needs the loop's objects: ``run_episode`` calls :meth:`bind_loop`
-with its :class:`~vaicam.experiments.episode.LoopContext` before the first step
+with its :class:`~vaicam.rollout.episode.LoopContext` before the first step
 (found through ``optimizer.predictor.bind_loop``; see
-:func:`vaicam.experiments.controllers.loop_extensions`).
+:func:`vaicam.control.builders.loop_extensions`).
 
 Supervisor: the predictor has no input statistics, so the out-of-distribution
 check is skipped; the spread is 0; the plausibility check still applies.

@@ -260,7 +260,7 @@ class HybridForceImpedance:
 
 
 class HybridLoop:
-    """The ``hybrid`` controller inside :func:`~vaicam.experiments.episode.run_episode`.
+    """The ``hybrid`` controller inside :func:`~vaicam.rollout.episode.run_episode`.
 
     A loop hook: :meth:`bind_loop` installs :meth:`__call__` as the loop's torque law.
     Before confirmed contact (and after a loss of the surface) the loop's impedance

@@ -10,7 +10,7 @@ Per step, in this order:
 
 The normal-force limit and the workspace box are checked on measurements by
 :meth:`SafetyLayer.check_state`; the episode reacts by retracting along the
-normal and ending (see ``vaicam.experiments.episode``). Pass it the force the
+normal and ending (see ``vaicam.rollout.episode``). Pass it the force the
 supervisor vouches for (``ForceTrackingController.f_limit_n``: the accepted
 reading, or a higher one confirmed by the next period), not the raw reading: a
 one-period spike must not stop the robot, a real impact must.

@@ -1,0 +1,1 @@
+"""Datasets on disk: episode files with units in the schema, manifests, and the protocols."""

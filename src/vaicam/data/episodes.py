@@ -27,9 +27,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-import vaicam
 from vaicam.errors import DatasetError
 from vaicam.io import atomic_write_bytes, atomic_write_json, sha256_file
+from vaicam.version import __version__
 
 
 class ColumnSpec(NamedTuple):
@@ -63,13 +63,10 @@ EPISODE_COLUMNS: Mapping[str, ColumnSpec] = MappingProxyType({
     "residual_m": ColumnSpec(_F8, "m", "residual r chosen by the optimizer (0 for DFC)"),
     "spread_n": ColumnSpec(_F8, "N", "ensemble spread at the chosen candidate (0 for DFC)"),
     "in_contact": ColumnSpec(_B, "", "tip touches the table"),
-    "phase": ColumnSpec(_I1, "", "0 approach, 1 settle, 2 line, 3 stop"),
+    "phase": ColumnSpec(_I1, "", "0 approach, 1 settle, 2 line, 3 stop"),  # vaicam.control.phases
     "fallback": ColumnSpec(_B, "", "optimizer fell back to the DFC setpoint"),
     "tau_limit_hit": ColumnSpec(_B, "", "a joint torque or torque-rate limit clipped the command"),
 })
-
-#: Values of the ``phase`` column.
-PHASE_APPROACH, PHASE_SETTLE, PHASE_LINE, PHASE_STOP = 0, 1, 2, 3
 
 SPLITS = ("train", "val", "test")
 MANIFEST_NAME = "manifest.json"
@@ -181,7 +178,7 @@ def write_episode(path: str | Path, columns: Mapping[str, Any],
     schema = pa.schema([_field(n, a) for n, a in arrays.items()],
                        metadata={_META_KEY: meta_json.encode(),
                                  _SCHEMA_VERSION_KEY: _SCHEMA_VERSION,
-                                 b"vaicam.package_version": vaicam.__version__.encode()})
+                                 b"vaicam.package_version": __version__.encode()})
     table = pa.Table.from_arrays([pa.array(a) for a in arrays.values()], schema=schema)
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink, compression="zstd", compression_level=_ZSTD_LEVEL,
@@ -345,7 +342,7 @@ def write_manifest(dataset_dir: str | Path, protocol: str, profile: str, seed: i
     manifest = {
         "format": MANIFEST_FORMAT,
         "format_version": MANIFEST_VERSION,
-        "package_version": vaicam.__version__,
+        "package_version": __version__,
         "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "protocol": protocol,
         "profile": profile,

@@ -16,7 +16,7 @@ dataset whatever the number of workers or the order in which episodes finish.
           Validation: 11 episodes, one per test speed (``v_peak`` = that speed).
 ``dma_surf`` DMA training data on varied surfaces (DMA-P, issue 8): the ``dma``
           plans (same sizes, its own seed stream) with ``params["surface"]``
-          cycling over ``vaicam.plant.surfaces.TRAINING_SURFACES`` (``default``,
+          cycling over ``vaicam.surfaces.TRAINING_SURFACES`` (``default``,
           ``pad``, ``mu_ramp``) for the training and for the validation
           episodes; the unseen surfaces (``soft``, ``slippery``, ``rough``)
           are never used.
@@ -108,7 +108,8 @@ def _exaggerated_force(rng: np.random.Generator) -> dict[str, float]:
             "force_phase_rad": rng.uniform(0, 2 * math.pi), "exploration_m": EXPLORATION_M}
 
 
-def _test_force(rng: np.random.Generator) -> dict[str, float]:
+def draw_test_force(rng: np.random.Generator) -> dict[str, float]:
+    """One force reference of the test distribution (m, a, f, phase; no exploration)."""
     return {"force_mean_n": rng.uniform(8.0, 16.0), "force_amp_n": rng.uniform(2.0, 6.0),
             "force_freq_hz": rng.uniform(0.1, 0.5), "force_phase_rad": rng.uniform(0, 2 * math.pi),
             "exploration_m": 0.0}
@@ -146,7 +147,7 @@ def plan_dma(sizes: ProfileSizes, seed: int, protocol: str = "dma") -> list[Epis
 
 def plan_dma_surf(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
     """The DMA plans spread over the training surfaces (``params["surface"]``)."""
-    from vaicam.plant.surfaces import TRAINING_SURFACES
+    from vaicam.surfaces import TRAINING_SURFACES
 
     plans = []
     n_tr = sizes.dma_train
@@ -166,7 +167,7 @@ def plan_test(sizes: ProfileSizes, seed: int) -> list[EpisodePlan]:
         length = min(sizes.test_length_m, v * sizes.test_max_duration_s)
         for j in range(sizes.test_per_speed):
             rng, s = rngs[i * sizes.test_per_speed + j]
-            params = {"speed_mps": v, "length_m": length, **_test_force(rng)}
+            params = {"speed_mps": v, "length_m": length, **draw_test_force(rng)}
             plans.append(EpisodePlan(f"test_v{v:.2f}_{j:02d}", "test", "line", s, params))
     return plans
 

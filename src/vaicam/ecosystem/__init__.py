@@ -1,19 +1,19 @@
 """Adapters that connect vaicam to the wider robotics and ML tool chain.
 
 Each module is a thin layer over the core (``vaicam.control``, ``vaicam.plant``,
-``vaicam.ma``, ``vaicam.experiments.episode``); none re-implements a control
+``vaicam.ma``, ``vaicam.rollout.episode``); none re-implements a control
 law, the plant or the model. The third-party packages they need are optional
 extras of the ``vaicam`` package:
 
 =====================  ==================================  ==========================
 module                 what                                extra (``pip install``)
 =====================  ==================================  ==========================
-``robot_api``          controller API for a real robot     none (numpy only)
+``robot_api``          the robot-side controller           none (numpy only)
+                       (:mod:`vaicam.control.robot`; re-exported)
 ``gym_env``            Gymnasium env ``vaicam/ForceTracking-v0``   ``vaicam[gym]``
 ``onnx_export``        the ensemble as one ONNX graph      ``vaicam[onnx]``
 ``render``             rollout video (MP4 / GIF)           ``vaicam[video]``
 ``mcap_trace``         episode as an MCAP file (ROS 2)     ``vaicam[mcap]``
-``cli_commands``       ``vaicam export / render / export-trace``
 =====================  ==================================  ==========================
 
 Importing this package registers the Gymnasium environment when gymnasium is
@@ -22,30 +22,11 @@ installed (and does nothing otherwise); it imports neither MuJoCo nor torch.
 
 from __future__ import annotations
 
-import importlib
-from types import ModuleType
-
-from vaicam.errors import MissingExtraError
+from vaicam.extras import require  # noqa: F401 - re-exported (older imports)
 
 #: Gymnasium id of the force-tracking environment.
 ENV_ID = "vaicam/ForceTracking-v0"
 ENV_ENTRY_POINT = "vaicam.ecosystem.gym_env:ForceTrackingEnv"
-
-
-def require(module: str, extra: str, what: str) -> ModuleType:
-    """Import an optional dependency or raise a one-line :class:`MissingExtraError`.
-
-    Args:
-        module: the module to import (``"onnxruntime"``).
-        extra: the vaicam extra that installs it (``"onnx"``).
-        what: the feature that needs it, for the message (``"ONNX export"``).
-    """
-    try:
-        return importlib.import_module(module)
-    except ImportError:
-        raise MissingExtraError(
-            f"{what} needs the '{extra}' extra ({module} is not installed): "
-            f"pip install 'vaicam[{extra}]'") from None
 
 
 def register_gym_env() -> bool:

@@ -5,9 +5,9 @@ table, descends until contact (DFC approach, run inside :meth:`reset`), holds th
 initial force for ``cfg.dfc.settle_s`` and then slides along a straight line at
 ``speed_mps`` while the normal force follows a sine reference. Every step is one
 1 ms control period of the same loop as
-:func:`vaicam.experiments.episode.run_episode`, driven step by step from the
+:func:`vaicam.rollout.episode.run_episode`, driven step by step from the
 same components (Plant, references,
-:class:`~vaicam.ecosystem.robot_api.VaicamRobotController` = ForceTrackingController
+:class:`~vaicam.control.robot.VaicamRobotController` = ForceTrackingController
 + CartesianImpedance + SafetyLayer); with zero actions it reproduces the DFC
 episode of ``run_episode`` bit for bit (tested).
 
@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from vaicam.ecosystem import require
+from vaicam.extras import require
 
 require("gymnasium", "gym", "The Gymnasium environment")
 
@@ -62,23 +62,27 @@ from vaicam.ecosystem.render import prefer_offscreen_gl  # noqa: E402
 prefer_offscreen_gl()  # before MuJoCo is imported (a no-op if it already is)
 
 from vaicam.config import VaicamConfig, default_config, from_dict, override  # noqa: E402
-from vaicam.data.protocols import TEST_SPEEDS_MPS, _test_force  # noqa: E402
-from vaicam.ecosystem.robot_api import ExternalResidual, VaicamRobotController  # noqa: E402
-from vaicam.errors import ConfigError, VaicamError  # noqa: E402
-from vaicam.experiments.episode import (  # noqa: E402
-    BOOL_COLUMNS,
-    FLOAT_COLUMNS,
-    SUPERVISOR_COLUMNS,
-    _approach_max_s,
-    build_position_reference,
-    episode_metrics,
-    n_steps_upper_bound,
-    start_configuration,
-    supervisor_metrics,
+from vaicam.control.phases import (  # noqa: E402
+    FINISHED,
+    LINE,
+    SETTLE,
+    STOP,
+    ApproachTimeout,
+    approach_timeout_s,
 )
+from vaicam.control.robot import ExternalResidual, VaicamRobotController  # noqa: E402
+from vaicam.data.protocols import TEST_SPEEDS_MPS, draw_test_force  # noqa: E402
+from vaicam.errors import ConfigError, VaicamError  # noqa: E402
 from vaicam.plant import panda_model as pm  # noqa: E402
 from vaicam.plant.plant import Plant  # noqa: E402
 from vaicam.references import SineForce  # noqa: E402
+from vaicam.rollout.episode import (  # noqa: E402
+    build_position_reference,
+    n_steps_upper_bound,
+    start_configuration,
+)
+from vaicam.rollout.log import EpisodeLog, true_tangential_speed  # noqa: E402
+from vaicam.rollout.metrics import episode_metrics, supervisor_metrics  # noqa: E402
 
 OBS_NAMES = ("z_m", "zdot_mps", "v_tan_mps", "f_z_n", "f_ref_n", "x_f_m")
 #: Observation bounds: generous physical limits (a safety stop ends the episode
@@ -88,7 +92,6 @@ OBS_HIGH = np.array([3.0, 20.0, 20.0, 1000.0, 1000.0, 3.0])
 #: reset() options that set ``cfg.episode`` fields.
 EPISODE_OPTIONS = ("speed_mps", "length_m", "force_mean_n", "force_amp_n", "force_freq_hz",
                    "force_phase_rad", "seed")
-_APPROACH, _SETTLE, _LINE, _STOP = 0, 1, 2, 3
 
 
 class ForceTrackingEnv(gym.Env):
@@ -129,7 +132,7 @@ class ForceTrackingEnv(gym.Env):
         self.render_mode = render_mode
         self.randomize = randomize
         self.max_line_s = max_line_s
-        self._act_phase = _SETTLE if act_from == "contact" else _LINE
+        self._act_phase = SETTLE if act_from == "contact" else LINE
         self.regularize = regularize
         self.record = record
         self.width, self.height, self.camera = width, height, camera
@@ -157,7 +160,7 @@ class ForceTrackingEnv(gym.Env):
         if self.randomize:
             if "speed_mps" not in e:
                 e["speed_mps"] = float(TEST_SPEEDS_MPS[int(rng.integers(len(TEST_SPEEDS_MPS)))])
-            drawn = _test_force(rng)  # the test protocol's own force distribution
+            drawn = draw_test_force(rng)  # the test protocol's own force distribution
             for key in ("force_mean_n", "force_amp_n", "force_freq_hz", "force_phase_rad"):
                 if key not in e:
                     e[key] = float(drawn[key])
@@ -189,25 +192,23 @@ class ForceTrackingEnv(gym.Env):
         self.residual = ExternalResidual()
         self.ctrl = VaicamRobotController(cfg, optimizer=self.residual,
                                           layout=self.residual.layout,
-                                          joint_damping_nmsprad=pm.JOINT_DAMPING)
+                                          joint_damping_nmsprad=pm.JOINT_DAMPING,
+                                          approach_timeout_s=approach_timeout_s(cfg))
         self.ctrl.reset(z0, rot_des=rot_des, q_posture=q0,
                         tau_start_nm=plant.data.qfrc_bias[:7])
+        self.ctrl.clock.line_duration_s = self.pos_ref.duration_s
         self._tau0 = self.ctrl.safety.last_tau.copy()
         self.z0 = z0
         self._n_max = n_steps_upper_bound(cfg, self.pos_ref, dt)
         self._noise = plant.noise_block(self._n_max)
-        self._approach_max_s = _approach_max_s(cfg)
         self._pos_xy[:] = (x0, y0)
         self._vel_xy[:] = 0.0
         self._f_hold = self.f_ref_fn(0.0)
         self._k = 0
-        self._phase = _APPROACH
-        self._t_phase = 0.0
         self._r_prev = 0.0
         self.status = "completed"
-        self._log: dict[str, list] | None = (
-            {k: [] for k in (*FLOAT_COLUMNS, *BOOL_COLUMNS, *SUPERVISOR_COLUMNS, "phase", "tau")}
-            if self.record else None)
+        self._log = EpisodeLog(self._n_max, z0) if self.record else None
+        self._n_logged = 0
         self._ready = True
         self._wall0 = time.perf_counter()
         end = self._sense()
@@ -216,12 +217,17 @@ class ForceTrackingEnv(gym.Env):
             end = self._advance()
         if end is not None:
             raise VaicamError(f"the episode ended ({self.status}) before the agent's first "
-                              f"step (act_from={'line' if self._act_phase == _LINE else 'contact'})")
+                              f"step (act_from={'line' if self._act_phase == LINE else 'contact'})")
         return self._observation(), self._info(0.0, 0.0)
 
     # ------------------------------------------------------------ one period
+    @property
+    def _phase(self) -> int:
+        """The phase of this period (the controller's clock, :mod:`vaicam.control.phases`)."""
+        return self.ctrl.clock.phase
+
     def _sense(self) -> str | None:
-        """Sense step k and run the phase logic of run_episode; returns 'line_end' or None."""
+        """Sense step k and set its references from the phase; returns 'line_end' or None."""
         k = self._k
         if k >= self._n_max:
             return "line_end"
@@ -229,28 +235,18 @@ class ForceTrackingEnv(gym.Env):
         st = self.plant.sense(self._noise[k])
         self._wrench[:] = st.wrench_on_env
         self._wrench[2] = -st.f_z_n  # the F/T model's noisy normal force, exactly
-        ph = self._phase
-        if ph == _APPROACH:
-            self._f_ref = self._f_hold
-            if self.ctrl.in_contact:
-                ph, self._t_phase = _SETTLE, t
-            if t > self._approach_max_s:
-                raise VaicamError("no contact with the table during the approach; "
-                                  "check plant.table_height_m and dfc.approach_height_m")
-        if ph == _SETTLE:
-            self._f_ref = self._f_hold
-            if t - self._t_phase >= self.cfg.dfc.settle_s:
-                ph, self._t_phase = _LINE, t
-        if ph == _LINE:
-            tau_m = t - self._t_phase
-            if tau_m > self.pos_ref.duration_s:
-                self._phase = ph
-                return "line_end"
-            self.pos_ref.eval(tau_m, self._pos_xy, self._vel_xy)
-            self._f_ref = self.f_ref_fn(tau_m)
-        if ph == _STOP:
-            self._f_ref = 0.0
-        self._phase = ph
+        event = self.ctrl.begin_period(t)
+        if self.ctrl.stopped == "approach_timeout":
+            raise ApproachTimeout()
+        clock = self.ctrl.clock
+        if event == FINISHED:
+            return "line_end"
+        ph = clock.phase
+        if ph == LINE:
+            self.pos_ref.eval(clock.line_s, self._pos_xy, self._vel_xy)
+            self._f_ref = self.f_ref_fn(clock.line_s)
+        else:
+            self._f_ref = 0.0 if ph == STOP else self._f_hold
         return None
 
     def _control(self, residual_m: float) -> None:
@@ -261,36 +257,20 @@ class ForceTrackingEnv(gym.Env):
                              self._pos_xy, self._vel_xy, tip_rot=st.tip_rot, q=st.q, qd=st.qd,
                              jac=st.jac, mass=st.mass_matrix, bias=st.bias_nm,
                              minv_jac_t=st.minv_jac_t)
-        if cmd.stopped is not None and self._phase != _STOP:
-            self._phase = _STOP
+        if cmd.stopped is not None and self.status == "completed":
             self.status = f"{cmd.stopped}_stop"  # force_limit / workspace / sensor_fault
         self.plant.actuate(cmd.tau_nm)
         if self._log is not None:
-            self._log_step(cmd)
+            self._log.record(self._k, self._t, st, true_tangential_speed(st), self._f_ref,
+                             self.ctrl.cycle, self._phase, cmd.tau_nm)
+            self._n_logged = self._k + 1
 
     def _advance(self) -> str | None:
         self._k += 1
         end = self._sense()
-        if end is None and self._phase == _STOP:
+        if end is None and self._phase == STOP:
             return "stop"
         return end
-
-    def _log_step(self, cmd) -> None:
-        st, log, ctrl = self.plant.state, self._log, self.ctrl.force
-        tw = st.tip_twist
-        vals = (self._t, st.tip_pos_m[0], st.tip_pos_m[1], st.tip_pos_m[2], tw[0], tw[1], tw[2],
-                math.hypot(tw[0], tw[1]), ctrl.f_safe_n, st.f_z_true_n, st.f_t_n, self._f_ref,
-                ctrl.dfc.z_ref_m if ctrl.in_contact_mode else self.z0, ctrl.x_f,
-                cmd.pos_des_m[2], ctrl.residual, ctrl.spread)
-        for name, v in zip(FLOAT_COLUMNS, vals, strict=True):
-            log[name].append(v)
-        for name, v in zip((*BOOL_COLUMNS, *SUPERVISOR_COLUMNS),
-                           (st.in_contact, ctrl.fallback, cmd.tau_limited, ctrl.hold,
-                            ctrl.recovering, False),
-                           strict=True):
-            log[name].append(v)
-        log["phase"].append(self._phase)
-        log["tau"].append(cmd.tau_nm.copy())
 
     # ------------------------------------------------------------ gym API
     def step(self, action):
@@ -341,17 +321,12 @@ class ForceTrackingEnv(gym.Env):
         """The steps so far in the episode schema of run_episode (``record=True``)."""
         if self._log is None:
             raise VaicamError("episode_columns() needs ForceTrackingEnv(record=True)")
-        out: dict[str, np.ndarray] = {k: np.asarray(self._log[k], dtype=float)
-                                      for k in FLOAT_COLUMNS}
-        out.update({k: np.asarray(self._log[k], dtype=bool)
-                    for k in (*BOOL_COLUMNS, *SUPERVISOR_COLUMNS)})
-        out["phase"] = np.asarray(self._log["phase"], dtype=np.int8)
-        return out
+        return self._log.columns(self._n_logged)
 
     def episode_metrics(self) -> dict[str, Any]:
         """The metrics of run_episode for the steps so far (``record=True``)."""
         cols = self.episode_columns()
-        tau = np.asarray(self._log["tau"]).reshape(-1, 7)
+        tau = self._log.tau[:self._n_logged]
         m = episode_metrics(cols, self.cfg, self.status, time.perf_counter() - self._wall0,
                             self.ctrl.safety, self.ctrl.force)
         m.update(supervisor_metrics(cols, self.cfg, tau, self._tau0, self.ctrl.safety,

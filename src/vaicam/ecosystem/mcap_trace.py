@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vaicam.ecosystem import require
 from vaicam.errors import ConfigError, VaicamError
+from vaicam.extras import require
 
 TOPIC_WRENCH = "/vaicam/wrench/measured"
 TOPIC_WRENCH_REF = "/vaicam/wrench/reference"

@@ -278,7 +278,7 @@ def render_episode(episode_dir: str | Path, out_file: str | Path, gif: bool = Fa
     Returns:
         The written file.
     """
-    from vaicam.ecosystem import require
+    from vaicam.extras import require
 
     require("imageio", "video", "Video rendering")
     require("imageio_ffmpeg" if not gif else "imageio", "video", "Video rendering")
@@ -287,9 +287,9 @@ def render_episode(episode_dir: str | Path, out_file: str | Path, gif: bool = Fa
     import mujoco
 
     from vaicam.errors import ConfigError
-    from vaicam.experiments.episode import start_configuration
     from vaicam.plant.ik import solve_tip_ik
     from vaicam.plant.plant import Plant
+    from vaicam.rollout.episode import start_configuration
 
     cols, cfg, metrics = load_episode(episode_dir, ["t_s", "x_m", "y_m", "z_m", "f_z_n",
                                                      "f_ref_n"])

@@ -23,8 +23,8 @@ import numpy as np
 from vaicam.config import VaicamConfig, default_config, override
 from vaicam.control.force_controller import ForceTrackingController
 from vaicam.control.optimizer import ResidualOptimizer
-from vaicam.experiments.episode import run_episode, start_configuration
 from vaicam.plant.plant import Plant
+from vaicam.rollout.episode import run_episode, start_configuration
 
 
 def bench_mj_step(cfg: VaicamConfig, n: int = 5000) -> float:
@@ -96,9 +96,9 @@ def _agreement(cfg: VaicamConfig, predictor, cols: dict[str, np.ndarray]) -> flo
 
 def _default_model(cfg: VaicamConfig, workdir: Path):
     """A DMA ensemble of the paper's architecture trained briefly on quick-profile data."""
-    from vaicam.data.collect import collect
     from vaicam.ma.checkpoint import load_checkpoint
     from vaicam.ma.pipeline import train_model
+    from vaicam.rollout.collect import collect
 
     collect("dma", "quick", workdir / "dma", workers=1, cfg=cfg, progress=False)
     train_model(workdir / "dma", "dma", workdir / "model",
@@ -138,7 +138,7 @@ def run_bench(model_dir: str | Path | None = None, cfg: VaicamConfig | None = No
     """Run every measurement (one process, one thread) and return the report."""
     import torch
 
-    from vaicam.experiments.controllers import make_residual_controller
+    from vaicam.control.builders import make_residual_controller
     from vaicam.ma.checkpoint import load_checkpoint
     from vaicam.ma.predictor import time_predict
 

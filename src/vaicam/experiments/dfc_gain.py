@@ -7,7 +7,7 @@ sweep runs the DFC at multiples of ``ki`` and VAICAM / VAICAM+ on the paper gain
 and on a stronger one, on the VAICAM+ tuning lines (test distribution, seed 1000,
 shortened; never the test set), and prints the RMSE per speed.
 
-    python -m vaicam.experiments.dfc_gain --model results/paper/models/dma [--out FILE.json]
+    vaicam dfc-gain --model results/paper/models/dma [--out FILE.json]
 
 It is a diagnostic, not a tuning: no default changes with it (the DFC stays the
 paper's, as the reproduction requires). Findings are in docs/extensions.md.
@@ -15,7 +15,6 @@ paper's, as the reproduction requires). Findings are in docs/extensions.md.
 
 from __future__ import annotations
 
-import argparse
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -37,9 +36,9 @@ def dfc_gain_sweep(model_dir: str | Path | None, factors=FACTORS, speeds=SPEEDS_
     Variants: ``dfc x f`` for every factor f; with a model, ``vaicam x f`` and
     ``vaicam_plus x f`` for every f in ``learned_factors``.
     """
-    from vaicam.data.collect import run_plan
-    from vaicam.experiments.controllers import make_residual_controller
+    from vaicam.control.builders import make_residual_controller
     from vaicam.ma.checkpoint import load_checkpoint
+    from vaicam.rollout.collect import run_plan
 
     base = cfg or default_config()
     plans = tuning_plans(n_per_speed=n_per_speed, speeds=speeds, max_duration_s=max_duration_s)
@@ -72,25 +71,3 @@ def to_markdown(r: dict[str, Any]) -> str:
         lines.append(f"| {name} | " + " | ".join(f"{x:.3f}" for x in vals)
                      + f" | {r['completed'][name]} |")
     return "\n".join(lines) + "\n"
-
-
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m vaicam.experiments.dfc_gain",
-                                 description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", type=Path, help="DMA model folder (omit: DFC only)")
-    ap.add_argument("--out", type=Path, help="write the result as JSON")
-    args = ap.parse_args(argv)
-    from threadpoolctl import threadpool_limits
-
-    from vaicam.io import atomic_write_json
-
-    with threadpool_limits(1):
-        r = dfc_gain_sweep(args.model)
-    print(to_markdown(r))
-    if args.out:
-        atomic_write_json(args.out, r)
-    return 0
-
-
-if __name__ == "__main__":   # pragma: no cover
-    raise SystemExit(main())

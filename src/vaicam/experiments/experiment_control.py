@@ -18,9 +18,11 @@ from typing import Any
 import numpy as np
 
 from vaicam.config import default_config, from_dict, to_dict
+from vaicam.control.phases import LINE
 from vaicam.data.episodes import load_dataset
 from vaicam.data.protocols import EpisodePlan
 from vaicam.io import atomic_write_json, sha256_file
+from vaicam.registry import layout_of
 
 CONTROLLERS = ("dfc", "oracle", "vaicam")
 TRACE_SPEED_MPS = 0.20
@@ -39,7 +41,7 @@ def run_groups_longest_first(tasks: list[tuple], cost, desc: str, workers, progr
                              executor) -> list[dict[str, Any]]:
     """Run :func:`_control_group_task` over ``tasks``, the costliest first (``cost(task)``);
     returns the per-episode results flattened in task order."""
-    from vaicam.experiments.runner import run_tasks
+    from vaicam.runner import run_tasks
 
     order = sorted(range(len(tasks)), key=lambda i: -cost(tasks[i]))
     done = run_tasks(_control_group_task, [tasks[i] for i in order], workers=workers,
@@ -79,10 +81,10 @@ def _model(model_dir: str, layout: str):
 
 
 def _episode_result(res, key: dict[str, Any]) -> dict[str, Any]:
-    from vaicam.data.collect import deterministic_metrics
+    from vaicam.rollout.collect import deterministic_metrics
 
     c = res.columns
-    seg = c["phase"] == 2
+    seg = c["phase"] == LINE
     return {"key": key, "metrics": deterministic_metrics(res.metrics),
             "fallback_fraction": float(c["fallback"][seg].mean()) if seg.any() else 0.0}
 
@@ -101,17 +103,16 @@ def run_group(plans: list[EpisodePlan], cfg, controller: str, model_dir: str | N
     """Run ``controller`` on every plan; with a model, in lock-step (batched model calls).
 
     Model-free controllers (``dfc``, ``hybrid``, ``bound``) run one after the other.
-    Returns the :class:`~vaicam.experiments.episode.EpisodeResult` list in plan order.
+    Returns the :class:`~vaicam.rollout.episode.EpisodeResult` list in plan order.
     """
-    from vaicam.data.collect import run_plan
-    from vaicam.experiments.controllers import make_residual_controller
-    from vaicam.experiments.lockstep import LockstepHub
-    from vaicam.ma.layouts import CONTROLLER_LAYOUT
+    from vaicam.control.builders import make_residual_controller
+    from vaicam.rollout.collect import run_plan
+    from vaicam.rollout.lockstep import LockstepHub
 
     if model_dir is None:
         return [run_plan(p, cfg, controller, *make_residual_controller(
             from_dict({"episode": {"controller": controller}}, cfg), None)) for p in plans]
-    model = _model(model_dir, CONTROLLER_LAYOUT[controller])
+    model = _model(model_dir, layout_of(controller))
     if len(plans) == 1:
         return [run_plan(plans[0], cfg, controller,
                          *make_residual_controller(cfg, None, model=model))]
@@ -129,7 +130,7 @@ def run_group(plans: list[EpisodePlan], cfg, controller: str, model_dir: str | N
 def _control_group_task(task: tuple) -> list[dict[str, Any]]:
     """Worker: one controller on a group of planned test episodes (or their cached results).
 
-    A group with a model runs in lock-step (:mod:`vaicam.experiments.lockstep`):
+    A group with a model runs in lock-step (:mod:`vaicam.rollout.lockstep`):
     the episodes' model calls are answered together. The group is the unit of
     work and of caching, since an answer depends at float32 rounding on what it
     was batched with; the grouping is fixed by the plan list (never by the worker
@@ -165,7 +166,7 @@ def _control_group_task(task: tuple) -> list[dict[str, Any]]:
 
 
 def _trace_of(c: dict[str, np.ndarray]) -> dict[str, list[float]]:
-    seg = c["phase"] == 2
+    seg = c["phase"] == LINE
     t = c["t_s"][seg]
     idx = slice(None, None, TRACE_DECIMATE)
     return {"t_s": (t - t[0])[idx].tolist(), "f_ref_n": c["f_ref_n"][seg][idx].tolist(),

@@ -1,7 +1,7 @@
 """Experiment III (beyond the paper): the method's ceiling, a stronger baseline, harder
 surfaces and VAICAM+.
 
-Controllers (``vaicam.experiments.controllers``):
+Controllers (``vaicam.control.builders``):
 
     dfc          the base controller
     oracle       DFC + residual on the SMA (static data)
@@ -13,7 +13,7 @@ Controllers (``vaicam.experiments.controllers``):
     bound        the same optimizer with the simulator as its model (not deployable:
                  the ceiling of the method in this plant)
 
-Surfaces (``vaicam.plant.surfaces``): the default table (the standard test set),
+Surfaces (``vaicam.surfaces``): the default table (the standard test set),
 an unseen uniform surface and a variable one (stiffness and friction changing
 along the line). Every surface gets the *same* test lines (references and seeds
 of the standard test set), so the comparison is paired.
@@ -43,6 +43,7 @@ import numpy as np
 from vaicam.config import VaicamConfig, default_config, to_dict
 from vaicam.data.protocols import EpisodePlan, plan_protocol
 from vaicam.errors import ConfigError
+from vaicam.experiments.models import PROTOCOL_OF_LAYOUT, ensure_models
 from vaicam.io import atomic_write_json, atomic_write_text, sha256_file
 
 EXT_CONTROLLERS = ("dfc", "oracle", "vaicam", "vaicam_plus", "vaicam_p", "hybrid", "bound")
@@ -86,47 +87,6 @@ def plan_extensions(profile: str, seed: int = 0,
                             {**p.params, "surface": s}) for p in picked] for s in surfaces}
 
 
-def _model_ready(model_dir: Path, data_dir: Path) -> bool:
-    from vaicam.data.episodes import dataset_fingerprint
-    from vaicam.ma.checkpoint import load_checkpoint
-
-    try:
-        return load_checkpoint(model_dir).metadata.get(
-            "dataset_fingerprint") == dataset_fingerprint(data_dir)
-    except Exception:
-        return False
-
-
-def ensure_models(profile: str, root: Path, cfg: VaicamConfig, seed: int = 0,
-                  workers: int | None = None, progress: bool = True, executor=None,
-                  given: dict[str, Path] | None = None) -> dict[str, Path]:
-    """Model folders for sma / dma / dmap: the ``given`` ones, else collected and trained
-    under ``root`` (reused when complete). dmap trains on ``dma_surf`` data."""
-    from vaicam.data.collect import collect, dataset_is_complete
-    from vaicam.experiments.runner import run_tasks
-    from vaicam.ma.pipeline import train_task
-
-    given = dict(given or {})
-    protocol = {"sma": "sma", "dma": "dma", "dmap": "dma_surf"}
-    out: dict[str, Path] = {}
-    todo = []
-    for name, proto in protocol.items():
-        if name in given:
-            out[name] = Path(given[name])
-            continue
-        data = root / "data" / proto
-        if not dataset_is_complete(data, proto, profile, seed):
-            collect(proto, profile, data, seed=seed, workers=workers, cfg=cfg,
-                    progress=progress, executor=executor)
-        out[name] = root / "models" / name
-        if not _model_ready(out[name], data):
-            todo.append((str(data), name, str(out[name]), to_dict(cfg), seed))
-    if todo:
-        run_tasks(train_task, todo, workers=min(len(todo), workers or 2), desc="train",
-                  progress=progress)
-    return out
-
-
 def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConfig | None = None,
                               models: dict[str, Path] | None = None, seed: int = 0,
                               workers: int | None = None, progress: bool = True,
@@ -149,9 +109,10 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConf
     if unknown:
         raise ConfigError(f"unknown controller(s) {unknown}; valid: {', '.join(EXT_CONTROLLERS)}")
     need = {MODEL_OF[c] for c in controllers if c in MODEL_OF}
-    mdirs = ensure_models(profile, out, cfg, seed=seed, workers=workers, progress=progress,
-                          executor=executor, given={k: v for k, v in (models or {}).items()
-                                                    if k in need}) if need else {}
+    mdirs = ensure_models(out, [n for n in PROTOCOL_OF_LAYOUT if n in need], profile, cfg, seed=seed, workers=workers,
+                          progress=progress, executor=executor,
+                          given={k: v for k, v in (models or {}).items() if k in need}
+                          ) if need else {}
     all_surfaces = [s for s, _ in EXT_SURFACES]
     surfaces = list(surfaces or all_surfaces)
     bad = [s for s in surfaces if s not in all_surfaces]

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vaicam.control.phases import LINE
 from vaicam.data.episodes import load_dataset
 from vaicam.errors import DatasetError
 from vaicam.ma.checkpoint import load_checkpoint
@@ -41,7 +42,7 @@ CHUNK_ROWS = 2048
 
 def segment_transitions(ep: dict[str, np.ndarray], columns: tuple[str, ...]):
     """Inputs ``(s_k, z_cmd_k)`` and the next measured force on the line segment."""
-    seg = (ep["phase"] == 2) & ep["in_contact"]
+    seg = (ep["phase"] == LINE) & ep["in_contact"]
     k = np.flatnonzero(seg[:-1] & seg[1:])
     x = np.column_stack([ep[c][k] for c in columns] + [ep["z_cmd_m"][k]])
     return x, ep["f_z_n"][k + 1]
@@ -137,7 +138,7 @@ def trajectory_rmses(models: list[EnsembleModel], episodes: list[dict[str, np.nd
     """
     index = []
     for i, ep in enumerate(episodes):
-        seg = (ep["phase"] == 2) & ep["in_contact"]
+        seg = (ep["phase"] == LINE) & ep["in_contact"]
         k = np.flatnonzero(seg[:-1] & seg[1:])
         if k.size == 0:
             raise DatasetError(f"test episode {i} has no force-controlled segment")

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vaicam.control.phases import LINE
 from vaicam.io import atomic_path
 
 
@@ -29,7 +30,7 @@ def plot_episode(columns: dict[str, np.ndarray], path: str | Path, title: str = 
     """Force vs reference, z command vs z, and the residual over time."""
     plt = _pyplot()
     t = columns["t_s"]
-    seg = columns["phase"] == 2
+    seg = columns["phase"] == LINE
     fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
     ax = axes[0]
     ax.plot(t, columns["f_z_n"], lw=0.8, label="measured $f_z$")

@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
-import vaicam
 from vaicam.errors import VaicamError
 from vaicam.io import atomic_path, atomic_write_json, atomic_write_text
+from vaicam.version import __version__
 
 PAPER_SPEEDS_MPS = (0.01, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
 
@@ -450,7 +450,7 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
     out = Path(out_dir)
     created = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     parts = [f"# VAICAM reproduction report\n\n"
-             f"vaicam {vaicam.__version__} · profile `{profile}` · {created}\n\n"
+             f"vaicam {__version__} · profile `{profile}` · {created}\n\n"
              "Absolute RMSEs depend on the simulator (the paper used Gazebo, this run "
              "MuJoCo); compare the ratios η and the shapes of the curves.\n"]
     parts.append("## Experiment I: model approximators (paper table `table:ma`)\n")

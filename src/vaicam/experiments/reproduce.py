@@ -22,24 +22,14 @@ from pathlib import Path
 from typing import Any
 
 from vaicam.config import VaicamConfig, default_config, to_dict
-from vaicam.data.collect import collect, dataset_is_complete
 from vaicam.data.episodes import dataset_fingerprint
+from vaicam.experiments.models import model_is_complete
 from vaicam.io import atomic_write_json, ensure_writable_dir
+from vaicam.rollout.collect import collect, dataset_is_complete
 
 
 def _log(msg: str) -> None:
     print(f"[vaicam reproduce] {msg}", flush=True)
-
-
-def _model_is_complete(model_dir: Path, data_dir: Path) -> bool:
-    """A checkpoint exists, loads, and was trained on exactly this dataset."""
-    from vaicam.ma.checkpoint import load_checkpoint
-
-    try:
-        model = load_checkpoint(model_dir)
-    except Exception:
-        return False
-    return model.metadata.get("dataset_fingerprint") == dataset_fingerprint(data_dir)
 
 
 class _Timer:
@@ -67,8 +57,8 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
     from vaicam.experiments.experiment_control import run_experiment_control
     from vaicam.experiments.experiment_ma import run_experiment_ma
     from vaicam.experiments.report import write_report
-    from vaicam.experiments.runner import run_tasks
     from vaicam.ma.pipeline import train_task
+    from vaicam.runner import run_tasks
 
     out = Path(out)
     if fresh and out.exists():
@@ -85,7 +75,7 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
         timer.run(f"collect_{p}", dataset_is_complete(data[p], p, profile, seed),
                   lambda p=p: collect(p, profile, data[p], seed=seed, workers=workers, cfg=cfg,
                                       progress=progress, executor=executor))
-    todo = [p for p in ("sma", "dma") if not _model_is_complete(models[p], data[p])]
+    todo = [p for p in ("sma", "dma") if not model_is_complete(models[p], data[p])]
     # Both models train side by side, one torch thread each (see ma.pipeline).
     timer.run("train_models", not todo, lambda: run_tasks(
         train_task, [(str(data[p]), p, str(models[p]), to_dict(cfg), seed) for p in todo],

@@ -14,11 +14,9 @@ set the ``HybridConfig`` defaults.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import math
 import time
-from pathlib import Path
 from typing import Any
 
 #: The grid of the documented tuning run (docs/hybrid.md).
@@ -33,8 +31,8 @@ DEFAULT_GRID: dict[str, tuple[float, ...]] = {
 def _episode(task: tuple[dict, dict, dict]) -> dict[str, Any]:
     """One (gains, plan) episode; top level so that a process pool can run it."""
     from vaicam.config import default_config, from_dict
-    from vaicam.data.collect import run_plan
     from vaicam.data.protocols import EpisodePlan
+    from vaicam.rollout.collect import run_plan
 
     cfg_d, gains, plan_d = task
     cfg = from_dict({**cfg_d, "hybrid": {**cfg_d.get("hybrid", {}), **gains}}, default_config())
@@ -60,7 +58,7 @@ def tune_hybrid(profile: str = "quick", seed: int = 0, grid: dict | None = None,
     from vaicam.config import HybridConfig, default_config, to_dict
     from vaicam.data.protocols import EpisodePlan, plan_protocol
     from vaicam.errors import ConfigError
-    from vaicam.experiments.runner import run_tasks
+    from vaicam.runner import run_tasks
 
     grid = dict(DEFAULT_GRID if grid is None else grid)
     fields = set(HybridConfig.__dataclass_fields__)
@@ -109,50 +107,3 @@ def tune_hybrid(profile: str = "quick", seed: int = 0, grid: dict | None = None,
             "fixed": {k: v for k, v in to_dict(base.hybrid).items() if k not in grid},
             "results": rows, "best": best, "chosen_gains": best["gains"],
             "episodes": len(tasks), "wall_time_s": wall}
-
-
-def _grid_arg(text: str) -> tuple[str, tuple[float, ...]]:
-    try:
-        name, vals = text.split("=", 1)
-        return name.strip(), tuple(float(v) for v in vals.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected FIELD=v1,v2,..., got {text!r}") from None
-
-
-def cmd_tune_hybrid(args: argparse.Namespace) -> int:
-    from vaicam.config import default_config, load_config_file
-    from vaicam.errors import VaicamError
-    from vaicam.io import atomic_write_json
-
-    if args.workers is not None and args.workers < 1:
-        raise VaicamError(f"--workers must be >= 1, got {args.workers}")
-    cfg = load_config_file(args.config) if args.config else default_config()
-    grid = dict(args.grid) if args.grid else None
-    rep = tune_hybrid(args.profile, args.seed, grid, cfg, args.max_duration, args.workers,
-                      progress=not args.no_progress)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(args.out, rep)
-    b = rep["best"]
-    gains = ", ".join(f"{k} = {v:g}" for k, v in b["gains"].items())
-    print(f"tune-hybrid: {len(rep['results'])} grid points x {len(rep['plans'])} DMA training "
-          f"plans in {rep['wall_time_s']:.0f} s; best {gains}: mean RMSE "
-          f"{b['rmse_mean_n']:.4f} N -> {args.out}")
-    return 0
-
-
-def register(subparsers) -> None:
-    """Add ``vaicam tune-hybrid`` to the CLI's subparsers."""
-    p = subparsers.add_parser("tune-hybrid", help="grid-search the hybrid force-impedance "
-                                                  "gains on the DMA training plans")
-    p.add_argument("--out", type=Path, required=True, help="JSON file for the results")
-    p.add_argument("--profile", choices=("quick", "paper"), default="quick")
-    p.add_argument("--seed", type=int, default=0, help="DMA protocol seed")
-    p.add_argument("--grid", type=_grid_arg, action="append", metavar="FIELD=V1,V2,...",
-                   help="grid of one HybridConfig field (repeatable; default: kp x ki_hz "
-                        "as in docs/hybrid.md)")
-    p.add_argument("--max-duration", type=float, default=None,
-                   help="shorten each training plan to this many seconds")
-    p.add_argument("--config", type=Path, help="JSON config (partial ok)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=cmd_tune_hybrid)

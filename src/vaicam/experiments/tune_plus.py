@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from vaicam.config import VaicamConfig, default_config, from_dict, to_dict
+from vaicam.control.phases import LINE
 from vaicam.data.protocols import SIZES, EpisodePlan, plan_test
 from vaicam.io import atomic_write_json
 
@@ -68,8 +69,8 @@ def tuning_plans(n_per_speed: int = 2, speeds=TUNE_SPEEDS_MPS, seed: int = TUNE_
 
 def _run_variant(base: VaicamConfig, model, controller: str, plus: dict[str, Any],
                  plans: list[EpisodePlan]) -> dict[str, Any]:
-    from vaicam.data.collect import run_plan
-    from vaicam.experiments.controllers import make_residual_controller
+    from vaicam.control.builders import make_residual_controller
+    from vaicam.rollout.collect import run_plan
 
     cfg = from_dict({"episode": {"controller": controller}, "optimizer_plus": plus}, base)
     rows = []
@@ -79,7 +80,7 @@ def _run_variant(base: VaicamConfig, model, controller: str, plus: dict[str, Any
         res = run_plan(p, cfg, controller, opt, layout)
         wall = time.perf_counter() - t0
         c, m = res.columns, res.metrics
-        seg = c["phase"] == 2
+        seg = c["phase"] == LINE
         rho = cfg.optimizer.rho_m
         r = c["residual_m"][seg]
         rows.append({
@@ -202,10 +203,3 @@ def tune_vaicam_plus(model_dir: str | Path = "results/paper/models/dma",
     if out_path is not None:
         atomic_write_json(Path(out_path), out)
     return out
-
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    res = tune_vaicam_plus(*(sys.argv[1:3]))
-    print("chosen:", res["chosen"], res["chosen_optimizer_plus"])

@@ -1,0 +1,1 @@
+"""The model approximator: state layouts, the ensemble, training, checkpoints, predictors."""

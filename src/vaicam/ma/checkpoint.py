@@ -24,19 +24,19 @@ import dataclasses
 import datetime as _dt
 import hashlib
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-import vaicam
 from vaicam.config import to_dict
 from vaicam.errors import CheckpointError
-from vaicam.io import atomic_write_bytes, atomic_write_json, ensure_writable_dir
+from vaicam.io import atomic_write_bytes, atomic_write_json, ensure_writable_dir, jsonable
 from vaicam.ma.ensemble import BatchedEnsemble, EnsembleModel
-from vaicam.ma.layouts import CONTROLLER_LAYOUT, LAYOUTS, StateLayout, get_layout
+from vaicam.ma.layouts import LAYOUTS, StateLayout, get_layout
+from vaicam.registry import CONTROLLERS
+from vaicam.version import __version__
 
 __all__ = ["EnsembleModel", "load_checkpoint", "save_checkpoint", "FORMAT_VERSION",
            "WEIGHTS_FILE", "META_FILE"]
@@ -49,31 +49,11 @@ _STATS = ("x_mean", "x_std", "y_mean", "y_std")
 _REQUIRED_KEYS = ("format_version", "layout", "architecture", "normalization", "tensors",
                   "package_version", "weights_sha256")
 
-#: Which controller uses each layout (the inverse of CONTROLLER_LAYOUT).
+#: Which controller uses each layout (the first, i.e. the paper's, controller of the registry).
 LAYOUT_CONTROLLER: dict[str, str] = {}
-for _c, _l in CONTROLLER_LAYOUT.items():          # the first (paper) controller of a layout
-    LAYOUT_CONTROLLER.setdefault(_l, _c)
-
-
-def _jsonable(obj: Any) -> Any:
-    """Plain-JSON copy of ``obj``: non-finite floats become None, numpy scalars floats."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if obj is None or isinstance(obj, str):
-        return obj
-    if isinstance(obj, Path):
-        return str(obj)
-    return str(obj)
+for _c in CONTROLLERS.values():
+    if _c.layout is not None:
+        LAYOUT_CONTROLLER.setdefault(_c.layout, _c.name)
 
 
 def _module_of(model: EnsembleModel | BatchedEnsemble) -> BatchedEnsemble:
@@ -119,7 +99,7 @@ def save_checkpoint(model: EnsembleModel | BatchedEnsemble, out_dir: str | Path,
     meta = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "package_version": vaicam.__version__,
+        "package_version": __version__,
         "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "layout": {"name": layout.name, "state_columns": list(layout.state_columns),
                    "action_column": layout.action_column, "force_index": layout.force_index},
@@ -138,7 +118,7 @@ def save_checkpoint(model: EnsembleModel | BatchedEnsemble, out_dir: str | Path,
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
         "extra": extra or {},
     }
-    meta = _jsonable(meta)
+    meta = jsonable(meta)
     atomic_write_bytes(out / WEIGHTS_FILE, blob)
     atomic_write_json(out / META_FILE, meta)  # last: the folder is complete once this exists
     return out
@@ -205,13 +185,14 @@ def _layout_of(root: Path, meta: dict[str, Any]) -> StateLayout:
 def _check_expected(root: Path, layout: StateLayout, expected: str | None) -> None:
     if expected is None:
         return
-    if expected in CONTROLLER_LAYOUT:             # a controller name: 'oracle' / 'vaicam'
-        controller, want = expected, CONTROLLER_LAYOUT[expected]
+    learned = {c.name: c.layout for c in CONTROLLERS.values() if c.layout is not None}
+    if expected in learned:                        # a controller name: 'oracle' / 'vaicam'
+        controller, want = expected, learned[expected]
     elif expected in LAYOUTS:                      # a layout name: 'sma' / 'dma'
         controller, want = LAYOUT_CONTROLLER.get(expected, "?"), expected
     else:
         raise CheckpointError(f"unknown expected layout {expected!r}; valid: "
-                              f"{', '.join([*LAYOUTS, *CONTROLLER_LAYOUT])}")
+                              f"{', '.join([*LAYOUTS, *learned])}")
     if layout.name != want:
         owner = LAYOUT_CONTROLLER.get(layout.name, "?").upper()
         raise CheckpointError(

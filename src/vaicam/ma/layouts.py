@@ -45,11 +45,6 @@ DMA = StateLayout("dma", ("z_m", "zdot_mps", "v_tan_mps", "f_z_n"))
 DMAP = StateLayout("dmap", ("z_m", "zdot_mps", "v_tan_mps", "y_m", "f_z_n"))
 LAYOUTS: dict[str, StateLayout] = {"sma": SMA, "dma": DMA, "dmap": DMAP}
 
-#: Which layout each learned controller needs.
-CONTROLLER_LAYOUT: dict[str, str] = {"oracle": "sma", "vaicam": "dma", "vaicam_plus": "dma",
-                                     "vaicam_p": "dmap"}
-
-
 def get_layout(name: str) -> StateLayout:
     try:
         return LAYOUTS[name]

@@ -67,6 +67,89 @@ class _Buffers(NamedTuple):
     mean: np.ndarray                 # (K,) view stat[M]
 
 
+class FoldedWeights(NamedTuple):
+    """An ensemble's weights folded for evaluation over candidates (shared by the predictors).
+
+    Input scaling (``1/sigma``) is folded into layer 1, biases ride as trailing weight
+    rows, the output keeps only the ``f_z`` column with the target de-normalisation
+    folded in (it yields ``delta f_z`` in newtons).
+    """
+
+    members: int
+    hidden: tuple[int, ...]
+    dtype: np.dtype
+    force_index: int
+    mu_s: np.ndarray        # (ns,) float64 state mean (centring in float64)
+    mu_a: float             # action mean
+    W1s_aug: np.ndarray     # (M, ns+1, H1+1): [W1s / sigma_s; b1], ones column -> h1's
+    w1a_aug: np.ndarray     # (M, H1+1): action row of W1 / sigma_a (0 in the ones column)
+    W_aug: tuple[np.ndarray, ...]  # hidden layers 2..L-1: (M, H+1, H) with the bias row
+    w_out: np.ndarray       # (M, H_last+1, 1): f_z output column, de-normalised
+    C: np.ndarray           # (M+1, M): rows 0..M-1 deviations / sqrt(M), row M the mean
+    input_mean: tuple[float, ...]
+    input_std: tuple[float, ...]
+
+
+def fold_weights(module: Any, layout: StateLayout, dtype: Any = np.float32) -> FoldedWeights:
+    """Fold a :class:`~vaicam.ma.ensemble.BatchedEnsemble` for :class:`FastEnsemblePredictor`."""
+    dt = np.dtype(dtype)
+    ns, fi = layout.n_state, layout.force_index
+    if module.n_in != ns + 1 or module.n_out != ns:
+        raise ValueError(f"layout {layout.name!r} needs an ensemble {ns + 1} -> {ns}")
+    if len(module.hidden) < 1:
+        raise ValueError("FastEnsemblePredictor needs at least one hidden layer")
+
+    def f64(t: Any) -> np.ndarray:
+        return t.detach().cpu().numpy().astype(np.float64)
+
+    Ws = [f64(w) for w in module.weights]          # (M, n_{l-1}, n_l)
+    bs = [f64(b)[:, 0, :] for b in module.biases]  # (M, n_l)
+    x_mean, x_std = f64(module.x_mean), f64(module.x_std)
+    y_mean, y_std = f64(module.y_mean), f64(module.y_std)
+    M, H = module.members, tuple(module.hidden)
+    # Member statistics as one small GEMM: rows 0..M-1 of C give the deviations
+    # from the mean divided by sqrt(M) (so their squares sum to the population
+    # variance), row M gives the mean.
+    C = np.vstack([(np.eye(M) - 1.0 / M) / np.sqrt(M), np.full((1, M), 1.0 / M)])
+    # Layer 1, state block (rows / sigma_s) plus bias row, with a ones column:
+    # (M, ns+1, H1+1), so that c[m, H1] = 1 becomes the ones column of h1.
+    W1s = np.zeros((M, ns + 1, H[0] + 1))
+    W1s[:, :ns, :-1] = Ws[0][:, :ns, :] / x_std[:ns, None]
+    W1s[:, ns, :-1] = bs[0]
+    W1s[:, ns, -1] = 1.0
+    w1a = np.zeros((M, H[0] + 1), dtype=dt)
+    w1a[:, :-1] = Ws[0][:, ns, :] / x_std[ns]
+    # Output layer: f_z column only, de-normalisation folded in -> delta f_z in N.
+    sd_f, mu_f = y_std[fi], y_mean[fi]
+    w_out = np.concatenate([Ws[-1][:, :, fi] * sd_f,
+                            (bs[-1][:, fi] * sd_f + mu_f)[:, None]], axis=1)
+    return FoldedWeights(
+        members=M, hidden=H, dtype=dt, force_index=fi,
+        mu_s=x_mean[:ns].copy(), mu_a=float(x_mean[ns]),
+        W1s_aug=np.ascontiguousarray(W1s, dtype=dt), w1a_aug=w1a,
+        W_aug=tuple(np.ascontiguousarray(np.concatenate([W, b[:, None, :]], axis=1), dtype=dt)
+                    for W, b in zip(Ws[1:-1], bs[1:-1], strict=True)),
+        w_out=np.ascontiguousarray(w_out[:, :, None], dtype=dt),
+        C=np.ascontiguousarray(C, dtype=dt),
+        input_mean=tuple(float(v) for v in x_mean), input_std=tuple(float(v) for v in x_std))
+
+
+def _hidden_to_stats(w: FoldedWeights, h: np.ndarray, outs, hs_next, zeros_next,
+                     y: np.ndarray, y2: np.ndarray, stat: np.ndarray, dev: np.ndarray,
+                     spread: np.ndarray) -> None:
+    """Layers 2..L-1 from the first hidden activation ``h``, the output column, and the
+    members' statistics: ``stat[M]`` = mean delta f_z, ``spread`` = population std."""
+    for W, out, h_next, zeros in zip(w.W_aug, outs, hs_next, zeros_next, strict=True):
+        np.matmul(h, W, out=out)           # one batched GEMM (bias via the ones column)
+        np.maximum(h_next, zeros, out=h_next)
+        h = h_next
+    np.matmul(h, w.w_out, out=y)           # per-member delta f_z [N]
+    np.matmul(w.C, y2, out=stat)           # deviations / sqrt(M) and the mean
+    np.multiply(dev, dev, out=dev)
+    np.add.reduce(dev, axis=0, out=spread)
+    np.sqrt(spread, out=spread)
+
+
 class FastEnsemblePredictor:
     """:class:`~vaicam.ma.layouts.ForcePredictor` backed by a trained ensemble (numpy only).
 
@@ -90,58 +173,19 @@ class FastEnsemblePredictor:
             raise ValueError(f"max_candidates must be >= 1, got {max_candidates}")
         self.layout: StateLayout = layout
         self.max_candidates = int(max_candidates)
-        self.dtype = dt = np.dtype(dtype)
-        ns, fi = layout.n_state, layout.force_index
-        if module.n_in != ns + 1 or module.n_out != ns:
-            raise ValueError(f"layout {layout.name!r} needs an ensemble {ns + 1} -> {ns}")
-        if len(module.hidden) < 1:
-            raise ValueError("FastEnsemblePredictor needs at least one hidden layer")
-
-        def f64(t: Any) -> np.ndarray:
-            return t.detach().cpu().numpy().astype(np.float64)
-
-        Ws = [f64(w) for w in module.weights]          # (M, n_{l-1}, n_l)
-        bs = [f64(b)[:, 0, :] for b in module.biases]  # (M, n_l)
-        x_mean, x_std = f64(module.x_mean), f64(module.x_std)
-        y_mean, y_std = f64(module.y_mean), f64(module.y_std)
-        self.members = M = module.members
-        self.hidden = H = tuple(module.hidden)
-        self._force_index = fi
-        # Member statistics as one small GEMM: rows 0..M-1 of C give the deviations
-        # from the mean divided by sqrt(M) (so their squares sum to the population
-        # variance), row M gives the mean.
-        C = np.vstack([(np.eye(M) - 1.0 / M) / np.sqrt(M), np.full((1, M), 1.0 / M)])
-        self._C = np.ascontiguousarray(C, dtype=dt)
-
-        # Input centring x - mu is done in float64 (z ~ 0.1 m vs sigma_z ~ 1 mm) and
-        # cast on store; the 1/sigma scaling is folded into the layer-1 weights.
-        self._mu_s, self._mu_a = x_mean[:ns].copy(), float(x_mean[ns])
-        self.input_mean: tuple[float, ...] = tuple(float(v) for v in x_mean)
-        self.input_std: tuple[float, ...] = tuple(float(v) for v in x_std)
-        self._sc_aug = np.ones(ns + 1, dtype=dt)                       # [s - mu_s, 1]
-        self._sc = self._sc_aug[:ns]
-        # Layer 1, state block (rows / sigma_s) plus bias row, with a ones column:
-        # (M, ns+1, H1+1), so that c[m, H1] = 1 becomes the ones column of h1.
-        W1s = np.zeros((M, ns + 1, H[0] + 1))
-        W1s[:, :ns, :-1] = Ws[0][:, :ns, :] / x_std[:ns, None]
-        W1s[:, ns, :-1] = bs[0]
-        W1s[:, ns, -1] = 1.0
-        self._W1s_aug = np.ascontiguousarray(W1s, dtype=dt)
+        self.weights = w = fold_weights(module, layout, dtype)
+        self.dtype = dt = w.dtype
+        self.members = M = w.members
+        self.hidden = H = w.hidden
+        self.input_mean: tuple[float, ...] = w.input_mean
+        self.input_std: tuple[float, ...] = w.input_std
+        self._sc_aug = np.ones(layout.n_state + 1, dtype=dt)           # [s - mu_s, 1]
+        self._sc = self._sc_aug[:layout.n_state]
         # L1[m] = [w1a[m] / sigma_a; c[m]] (M, 2, H1+1): row 0 = action row of W1
         # (0 in the ones column), row 1 = c[m], rewritten by every call.
         self._L1 = np.zeros((M, 2, H[0] + 1), dtype=dt)
-        self._L1[:, 0, :-1] = Ws[0][:, ns, :] / x_std[ns]
+        self._L1[:, 0, :] = w.w1a_aug
         self._c = self._L1[:, 1, :]
-        # Hidden layers 2..L-1 with the bias appended as a last weight row.
-        self._W_aug = tuple(
-            np.ascontiguousarray(np.concatenate([W, b[:, None, :]], axis=1), dtype=dt)
-            for W, b in zip(Ws[1:-1], bs[1:-1], strict=True))
-        # Output layer: f_z column only, de-normalisation folded in -> delta f_z in N.
-        sd_f, mu_f = y_std[fi], y_mean[fi]
-        w_out = np.concatenate([Ws[-1][:, :, fi] * sd_f,
-                                (bs[-1][:, fi] * sd_f + mu_f)[:, None]], axis=1)
-        self._w_out = np.ascontiguousarray(w_out[:, :, None], dtype=dt)  # (M, H_last+1, 1)
-
         self._buffers: dict[int, _Buffers] = {}
 
     def prepare(self, *Ks: int) -> None:
@@ -181,32 +225,22 @@ class FastEnsemblePredictor:
         b = self._buffers.get(K)
         if b is None:
             b = self._buffers_for(K)
+        w = self.weights
         # 1. Centred state (float64, cast on store) and c[m] = [s - mu_s, 1] @ [W1s; b1].
-        np.subtract(state, self._mu_s, out=self._sc)
-        np.matmul(self._sc_aug, self._W1s_aug, out=self._c)
+        np.subtract(state, w.mu_s, out=self._sc)
+        np.matmul(self._sc_aug, w.W1s_aug, out=self._c)
         # 2. Centred candidates (float64, cast on store) next to the ones column.
-        np.subtract(z_cmd, self._mu_a, out=b.zn)
+        np.subtract(z_cmd, w.mu_a, out=b.zn)
         # 3. Layer 1 for all candidates: h1 = relu([z - mu_a, 1] @ [w1a / sigma_a; c]).
         h = b.hs[0]
         np.matmul(b.zaug, self._L1, out=h)
         np.maximum(h, b.zeros[0], out=h)
-        # 4. Layers 2..L-1: one batched GEMM each (bias via the ones column) + ReLU.
-        for W, out, h_next, zeros in zip(self._W_aug, b.outs, b.hs[1:], b.zeros[1:],
-                                         strict=True):
-            np.matmul(h, W, out=out)
-            np.maximum(h_next, zeros, out=h_next)
-            h = h_next
-        # 5. Per-member delta f_z [N] (de-normalisation folded into the weights).
-        np.matmul(h, self._w_out, out=b.y)
-        # 6. Mean and population std over members (one GEMM + 4 element-wise calls).
-        np.matmul(self._C, b.y2, out=b.stat)
-        np.multiply(b.dev, b.dev, out=b.dev)
+        # 4.-6. Layers 2..L-1, the output column, mean and population std over members.
         # (Slicing the caller's arrays is skipped when they are exactly K long.)
         om = out_mean if out_mean.shape[0] == K else out_mean[:K]
         osp = out_spread if out_spread.shape[0] == K else out_spread[:K]
-        np.add.reduce(b.dev, axis=0, out=osp)
-        np.sqrt(osp, out=osp)
-        np.add(b.mean, state[self._force_index], out=om)
+        _hidden_to_stats(w, h, b.outs, b.hs[1:], b.zeros[1:], b.y, b.y2, b.stat, b.dev, osp)
+        np.add(b.mean, state[w.force_index], out=om)
 
 
 def time_predict(pred: ForcePredictor, K: int, n: int = 2000, seed: int = 0,
@@ -249,11 +283,11 @@ class MultiStatePredictor:
 
     :meth:`FastEnsemblePredictor.predict_force` evaluates K candidates that share
     one state. When several episodes run in lock-step in one process
-    (:mod:`vaicam.experiments.lockstep`), each control step asks for a handful of
+    (:mod:`vaicam.rollout.lockstep`), each control step asks for a handful of
     candidates per episode; alone, each such call is dominated by fixed costs (the
     weights of the two hidden GEMMs streamed for a few rows, ~a dozen numpy calls).
     This class evaluates the candidates of E requests together, each row with its
-    own state:
+    own state, on the base predictor's :class:`FoldedWeights`:
 
         a1[m, j] = z_n,j w1a[m] + c_e(j)[m],    c_e[m] = [s_e - mu_s, 1] @ [W1s[m]; b1[m]]
 
@@ -286,7 +320,7 @@ class MultiStatePredictor:
         self._s64 = np.empty((E, ns))                       # float64 centring
         # Layer-1 operand [w1a; c_1..c_E] per member: (M, 1 + E, H1 + 1).
         self._L = np.zeros((M, 1 + E, H[0] + 1), dtype=dt)
-        self._L[:, 0, :] = base._L1[:, 0, :]
+        self._L[:, 0, :] = base.weights.w1a_aug
         self._A = np.zeros((R, 1 + E), dtype=dt)            # [z_n, onehot(owner)]
         self._z64 = np.empty(R)
         self._hs = tuple(np.ones((M, R, h + 1), dtype=dt) for h in H)
@@ -308,8 +342,8 @@ class MultiStatePredictor:
         R = sum(counts)
         if R > self.max_rows:
             raise ValueError(f"got {R} candidate rows; built for at most {self.max_rows}")
-        b = self.base
-        fi = b._force_index
+        w = self.base.weights
+        fi = w.force_index
         A, z64, f0 = self._A, self._z64, self._f0
         A[:R, 1:1 + E] = 0.0
         j = 0
@@ -321,29 +355,19 @@ class MultiStatePredictor:
             f0[j:j + k] = states[e][fi]
             j += k
         # 1. c_e for every request: [s_e - mu_s, 1] @ [W1s; b1] -> rows 1..E of L.
-        np.subtract(self._s64[:E], b._mu_s, out=self._sc[:E, :-1])
-        np.matmul(self._sc[:E], b._W1s_aug, out=self._L[:, 1:1 + E, :])
+        np.subtract(self._s64[:E], w.mu_s, out=self._sc[:E, :-1])
+        np.matmul(self._sc[:E], w.W1s_aug, out=self._L[:, 1:1 + E, :])
         # 2. Layer 1 for all rows (the ones column of c_e carries the ones column of h1).
-        np.subtract(z64[:R], b._mu_a, out=A[:R, 0])
+        np.subtract(z64[:R], w.mu_a, out=A[:R, 0])
         h = self._hs[0][:, :R]
         np.matmul(A[:R, :1 + E], self._L[:, :1 + E], out=h)
         np.maximum(h, self._zeros[0][:, :R], out=h)
-        # 3. Hidden layers 2..L-1.
-        for W, hn, zz in zip(b._W_aug, self._hs[1:], self._zeros[1:], strict=True):
-            hn = hn[:, :R]
-            np.matmul(h, W, out=hn[:, :, :-1])
-            np.maximum(hn, zz[:, :R], out=hn)
-            h = hn
-        # 4. Output column, members' mean and population std.
-        y = self._y[:, :R]
-        np.matmul(h, b._w_out, out=y)
-        st = self._stat[:, :R]
-        np.matmul(b._C, y[:, :, 0], out=st)
-        dev = st[:-1]
-        np.multiply(dev, dev, out=dev)
-        sp = self._spread[:R]
-        np.add.reduce(dev, axis=0, out=sp)
-        np.sqrt(sp, out=sp)
+        # 3.-4. Hidden layers 2..L-1, output column, members' mean and population std.
+        hs_next = tuple(hn[:, :R] for hn in self._hs[1:])
+        y, st, sp = self._y[:, :R], self._stat[:, :R], self._spread[:R]
+        _hidden_to_stats(w, h, tuple(hn[:, :, :-1] for hn in hs_next), hs_next,
+                         tuple(zz[:, :R] for zz in self._zeros[1:]), y, y[:, :, 0], st,
+                         st[:-1], sp)
         mean = self._mean[:R]
         np.add(st[-1], f0[:R], out=mean)
         j = 0

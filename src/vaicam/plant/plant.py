@@ -9,7 +9,7 @@ of step k-1 (one-sample sensor latency, as on the real robot).
 Hot path: every array the loop touches is preallocated here; ``sense`` and
 ``actuate`` allocate nothing.
 
-Surfaces (``plant.surface``, :mod:`vaicam.plant.surfaces`): the table is one
+Surfaces (``plant.surface``, :mod:`vaicam.surfaces`): the table is one
 geom. For a surface with explicit stiffness, its solref is rewritten before
 every ``mj_step1`` from the stiffness profile at the tip's predicted y; for a
 surface whose mu varies, mu is looked up at the contact point in
@@ -29,7 +29,8 @@ from vaicam.config import PlantConfig
 from vaicam.errors import ConfigError
 from vaicam.plant import panda_model as pm
 from vaicam.plant.contact import coulomb_force
-from vaicam.plant.surfaces import get_surface, spring_solimp, spring_solref
+from vaicam.plant.surfaces import compile_surface, spring_solimp, spring_solref
+from vaicam.surfaces import get_surface
 
 
 @dataclass
@@ -114,7 +115,7 @@ class Plant:
         if self.surface.name != "default" and self._native:
             raise ConfigError(f"plant.surface {cfg.surface!r} needs plant.contact_model "
                               "'regularized_coulomb' (the native model supports only 'default')")
-        prof = self.surface_profile = self.surface.compile(cfg.friction_mu)
+        prof = self.surface_profile = compile_surface(self.surface, cfg.friction_mu)
         # Friction: the default keeps cfg.friction_mu itself (bit-identical path).
         self._mu = cfg.friction_mu if self.surface.name == "default" else prof.mu_constant
         self._mu_varies = prof.mu_varies

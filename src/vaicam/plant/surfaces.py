@@ -1,55 +1,4 @@
-"""Table surfaces whose normal stiffness and Coulomb friction change along the path.
-
-Data model
-----------
-A :class:`Surface` is a base :class:`Material` plus :class:`Patch` es, bands of
-the table top ``y_min_m <= y < y_max_m`` (world y, the direction of the test
-line at x = ``episode.line_x_m``), each with its own material, and optionally a
-:class:`MuRamp` (mu linear in y). A material has
-
-- ``stiffness_npm``: the normal contact stiffness [N/m], i.e. the static slope
-  dF_n / d(penetration); ``None`` = the table's own MuJoCo contact
-  (``plant.contact_timeconst_s`` / ``contact_dampratio`` and the default solimp,
-  exactly today's table: 5.17e6 N/m, see below);
-- ``damping_nspm``: the normal contact damping [N s/m];
-- ``mu``: the Coulomb coefficient of the regularised friction force
-  (``vaicam.plant.contact``); ``None`` = ``plant.friction_mu``.
-
-Presets (``SURFACES``; select with ``plant.surface``)
-------------------------------------------------------
-
-============  ==================================================================
-``default``   today's table, bit-identical: MuJoCo contact solref
-              (0.005 s, 1.0) / solimp (0.95, 0.99, 1 mm), constant
-              ``mu = plant.friction_mu`` (0.2). Its static stiffness, measured
-              and derived (K imp^2 / ((1 - imp) diagApprox), K = 1/(0.99 * 0.005)^2,
-              imp = 0.95, diagApprox = 0.1426 1/kg), is 5.17e6 N/m.
-``wood``      uniform wood as an explicit spring: 5.2e6 N/m (the default's
-              stiffness, rounded up), 2000 N s/m, mu 0.2. The base of ``pad``.
-``pad``       ``wood`` with a soft pad over y in [-0.2, 0.2] m (0.4 m wide,
-              centred on the line's middle): 5000 N/m, 100 N s/m, mu 0.2. At
-              12 N the pad compresses 2.4 mm (wood: 2.3 um); in series with the
-              impedance stiffness K_d,z = 1700 N/m the force-per-setpoint slope
-              drops from ~1700 to 1270 N/m (-25 %), and crossing an edge moves
-              the surface by F/k, a disturbance the DFC must reject.
-              Damping: contact mode of the ~3 kg Cartesian tip mass on the pad
-              (~6.5 Hz) at damping ratio ~0.4. The edges are blended over
-              ``edge_m`` = 0.15 m (fully soft for |y| < 0.125 m, wood for
-              |y| > 0.275 m), see "Edges" below.
-``mu_ramp``   the default table's stiffness (its own contact) with mu rising
-              linearly from 0.1 at y = -0.6 m to 0.4 at y = +0.6 m (the test
-              line), constant beyond; the mean 0.25 is close to the default 0.2.
-``pad_mu``    ``pad`` + the ``mu_ramp`` friction: the "variable" surface.
-``soft``      unseen, uniformly softer: 1e4 N/m, 150 N s/m, mu 0.2 (between the
-              pad and wood: slope 1450 N/m in series with K_d,z, -15 %).
-``slippery``  unseen: the default table's contact, mu 0.05 (below the trained
-              range 0.1-0.4).
-``rough``     unseen: the default table's contact, mu 0.5 (above it).
-============  ==================================================================
-
-``TRAINING_SURFACES`` (``default``, ``pad``, ``mu_ramp``) are the ones the
-``dma_surf`` data protocol trains on; ``soft``, ``slippery`` and ``rough`` are
-held out.
+"""How the plant realises a surface of :mod:`vaicam.surfaces` (the catalogue).
 
 How the plant realises a surface
 --------------------------------
@@ -101,11 +50,11 @@ the ``default`` surface.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from vaicam.errors import ConfigError
+from vaicam.surfaces import Surface
 
 #: Constant MuJoCo impedance of every explicit-stiffness material (see module doc).
 SPRING_IMPEDANCE = 0.01
@@ -113,121 +62,6 @@ SPRING_IMPEDANCE = 0.01
 PROFILE_Y_MIN_M = -0.8
 PROFILE_Y_MAX_M = 0.8
 PROFILE_STEP_M = 0.001
-_K_MIN_NPM, _K_MAX_NPM = 100.0, 1e7
-
-
-@dataclass(frozen=True)
-class Material:
-    """Contact properties of a piece of the table top.
-
-    Attributes:
-        stiffness_npm: normal stiffness dF_n/d(penetration) [N/m]; None = the
-            table's own MuJoCo contact (``plant.contact_timeconst_s``, ~5.17e6 N/m).
-        damping_nspm: normal damping [N s/m] (ignored when stiffness_npm is None).
-        mu: Coulomb coefficient; None = ``plant.friction_mu`` (or the surface's ramp).
-    """
-
-    stiffness_npm: float | None = None
-    damping_nspm: float = 0.0
-    mu: float | None = None
-
-    def __post_init__(self) -> None:
-        k = self.stiffness_npm
-        if k is not None and not (_K_MIN_NPM <= k <= _K_MAX_NPM):
-            raise ConfigError(f"surface material: stiffness_npm must be in "
-                              f"[{_K_MIN_NPM:g}, {_K_MAX_NPM:g}] N/m, got {k!r}")
-        if not (math.isfinite(self.damping_nspm) and self.damping_nspm >= 0.0):
-            raise ConfigError(f"surface material: damping_nspm must be >= 0, got "
-                              f"{self.damping_nspm!r}")
-        if self.mu is not None and not (0.0 <= self.mu <= 2.0):
-            raise ConfigError(f"surface material: mu must be in [0, 2], got {self.mu!r}")
-
-
-@dataclass(frozen=True)
-class Patch:
-    """A band ``y_min_m <= y < y_max_m`` of the table top (world y) made of ``material``."""
-
-    y_min_m: float
-    y_max_m: float
-    material: Material
-
-    def __post_init__(self) -> None:
-        if not self.y_min_m < self.y_max_m:
-            raise ConfigError(f"surface patch: y_min_m {self.y_min_m} must be below "
-                              f"y_max_m {self.y_max_m}")
-
-
-@dataclass(frozen=True)
-class MuRamp:
-    """mu linear from ``mu_start`` at ``y_start_m`` to ``mu_end`` at ``y_end_m``, constant beyond."""
-
-    y_start_m: float
-    y_end_m: float
-    mu_start: float
-    mu_end: float
-
-    def __post_init__(self) -> None:
-        if not self.y_start_m < self.y_end_m:
-            raise ConfigError("surface mu ramp: y_start_m must be below y_end_m")
-        for mu in (self.mu_start, self.mu_end):
-            if not 0.0 <= mu <= 2.0:
-                raise ConfigError(f"surface mu ramp: mu must be in [0, 2], got {mu!r}")
-
-    def mu_at(self, y_m: float) -> float:
-        t = min(1.0, max(0.0, (y_m - self.y_start_m) / (self.y_end_m - self.y_start_m)))
-        return self.mu_start + t * (self.mu_end - self.mu_start)
-
-
-@dataclass(frozen=True)
-class Surface:
-    """A named table top: ``base`` everywhere, each patch over its band (later ones win)."""
-
-    name: str
-    base: Material = field(default_factory=Material)
-    patches: tuple[Patch, ...] = ()
-    mu_ramp: MuRamp | None = None
-    edge_m: float = 0.15
-    description: str = ""
-
-    def __post_init__(self) -> None:
-        mats = (self.base, *(p.material for p in self.patches))
-        native = [m.stiffness_npm is None for m in mats]
-        if any(native) and not all(native):
-            raise ConfigError(f"surface {self.name!r}: the table's own contact "
-                              "(stiffness_npm None) cannot be mixed with explicit stiffnesses")
-        if self.mu_ramp is not None and any(m.mu is not None for m in mats):
-            raise ConfigError(f"surface {self.name!r}: with a mu ramp, every material's mu "
-                              "must be None")
-        if not 0.0 <= self.edge_m <= 0.2:
-            raise ConfigError(f"surface {self.name!r}: edge_m must be in [0, 0.2] m")
-
-    @property
-    def native_stiffness(self) -> bool:
-        """True when the table keeps its own MuJoCo contact (no runtime solref update)."""
-        return self.base.stiffness_npm is None
-
-    def material_at(self, y_m: float) -> Material:
-        """The material of the band containing ``y_m`` (no edge blending)."""
-        mat = self.base
-        for p in self.patches:
-            if p.y_min_m <= y_m < p.y_max_m:
-                mat = p.material
-        return mat
-
-    def stiffness_npm_at(self, y_m: float) -> float | None:
-        """Configured normal stiffness at ``y_m`` [N/m] (None: the table's own contact)."""
-        return self.material_at(y_m).stiffness_npm
-
-    def mu_at(self, y_m: float, default_mu: float) -> float:
-        """Configured Coulomb coefficient at ``y_m`` (no edge blending)."""
-        if self.mu_ramp is not None:
-            return self.mu_ramp.mu_at(y_m)
-        mu = self.material_at(y_m).mu
-        return default_mu if mu is None else mu
-
-    def compile(self, default_mu: float) -> SurfaceProfile:
-        """Sample the surface on the plant's lookup grid (edges blended over ``edge_m``)."""
-        return SurfaceProfile.build(self, default_mu)
 
 
 def _blend(values: np.ndarray, width_m: float) -> np.ndarray:
@@ -339,35 +173,6 @@ def spring_solimp(impedance: float = SPRING_IMPEDANCE) -> tuple[float, float, fl
     return (impedance, impedance, 0.001, 0.5, 2.0)
 
 
-# ---------------------------------------------------------------- the registry
-WOOD = Material(5.2e6, 2000.0, None)
-PAD = Material(5000.0, 100.0, None)
-SOFT = Material(1.0e4, 150.0, None)
-PAD_PATCH = Patch(-0.2, 0.2, PAD)
-LINE_MU_RAMP = MuRamp(-0.6, 0.6, 0.1, 0.4)
-
-SURFACES: dict[str, Surface] = {s.name: s for s in (
-    Surface("default", description="today's table: MuJoCo contact, mu = plant.friction_mu"),
-    Surface("wood", WOOD, description="uniform wood, explicit 5.2e6 N/m spring"),
-    Surface("pad", WOOD, (PAD_PATCH,), description="wood + 5000 N/m pad over |y| < 0.2 m"),
-    Surface("mu_ramp", mu_ramp=LINE_MU_RAMP,
-            description="default stiffness, mu 0.1 -> 0.4 along y in [-0.6, 0.6] m"),
-    Surface("pad_mu", WOOD, (PAD_PATCH,), mu_ramp=LINE_MU_RAMP,
-            description="pad + mu ramp (the variable surface)"),
-    Surface("soft", SOFT, description="unseen: uniform 1e4 N/m"),
-    Surface("slippery", Material(None, 0.0, 0.05), description="unseen: mu 0.05"),
-    Surface("rough", Material(None, 0.0, 0.5), description="unseen: mu 0.5"),
-)}
-SURFACE_NAMES: tuple[str, ...] = tuple(SURFACES)
-#: Surfaces of the ``dma_surf`` training protocol; the others are unseen.
-TRAINING_SURFACES: tuple[str, ...] = ("default", "pad", "mu_ramp")
-UNSEEN_SURFACES: tuple[str, ...] = ("soft", "slippery", "rough")
-
-
-def get_surface(name: str) -> Surface:
-    """The registered surface ``name`` (ConfigError listing the valid names otherwise)."""
-    try:
-        return SURFACES[name]
-    except KeyError:
-        raise ConfigError(f"plant.surface: unknown surface {name!r}; valid surfaces: "
-                          f"{', '.join(SURFACE_NAMES)}") from None
+def compile_surface(surface: Surface, default_mu: float) -> SurfaceProfile:
+    """Sample ``surface`` on the plant's lookup grid (edges blended over ``edge_m``)."""
+    return SurfaceProfile.build(surface, default_mu)

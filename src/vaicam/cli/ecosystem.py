@@ -1,7 +1,6 @@
 """Subcommands ``vaicam export``, ``vaicam render`` and ``vaicam export-trace``.
 
-``register(subparsers)`` adds them to the ``vaicam`` parser (``vaicam.cli``
-calls it through its ``_EXTRA_COMMANDS`` list). Every command imports its
+``register(subparsers)`` adds them to the ``vaicam`` parser. Every command imports its
 optional dependency only when run; a missing extra is a one-line
 :class:`~vaicam.errors.MissingExtraError` with the install command.
 """
@@ -11,6 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vaicam.cli.common import positive_int
 from vaicam.errors import ConfigError
 
 
@@ -50,16 +50,6 @@ def cmd_export_trace(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
 def register(sub) -> None:
     """Add ``export``, ``render`` and ``export-trace`` to the ``vaicam`` subparsers."""
     e = sub.add_parser("export", help="export a trained model (ONNX, normalisation inside)")
@@ -68,7 +58,7 @@ def register(sub) -> None:
     e.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     e.add_argument("--no-verify", action="store_true",
                    help="skip the onnxruntime-vs-torch check (max |diff| <= 1e-5)")
-    e.add_argument("--latency", type=_positive_int, nargs="?", const=61, default=None,
+    e.add_argument("--latency", type=positive_int, nargs="?", const=61, default=None,
                    metavar="K", help="also time one call with K candidates (default 61)")
     e.set_defaults(func=cmd_export)
 
@@ -79,8 +69,8 @@ def register(sub) -> None:
     r.add_argument("--fps", type=float, help="frame rate (default 30, GIF 15)")
     r.add_argument("--start", type=float, default=0.0, help="clip start, episode time [s]")
     r.add_argument("--duration", type=float, help="clip length [s] (default: to the end)")
-    r.add_argument("--width", type=_positive_int, default=640, help="3D view width [px]")
-    r.add_argument("--height", type=_positive_int, default=480, help="3D view height [px]")
+    r.add_argument("--width", type=positive_int, default=640, help="3D view width [px]")
+    r.add_argument("--height", type=positive_int, default=480, help="3D view height [px]")
     r.add_argument("--quality", choices=("auto", "fast", "full"), default="auto",
                    help="'fast' drops MSAA, shadows and reflections (auto: fast on a "
                         "software OpenGL)")
@@ -91,19 +81,3 @@ def register(sub) -> None:
     t.add_argument("--out", type=Path, required=True, help="the .mcap file to write")
     t.add_argument("--rate", type=float, help="downsample to this rate [Hz] (default: 1 kHz)")
     t.set_defaults(func=cmd_export_trace)
-
-
-def main(argv=None) -> int:
-    """``python -m vaicam.ecosystem.cli_commands ...``: the vaicam CLI with these commands.
-
-    (Equivalent to ``vaicam ...`` once ``vaicam.cli`` registers :func:`register`.)
-    """
-    from vaicam import cli
-
-    return cli.main(argv)  # vaicam.cli registers these commands itself
-
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    sys.exit(main())

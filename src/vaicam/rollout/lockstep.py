@@ -8,7 +8,7 @@ E episodes asking at the same time are cheaper answered together
 (:class:`~vaicam.ma.predictor.MultiStatePredictor`, one batched evaluation with a
 state per row).
 
-The episodes stay ordinary :func:`~vaicam.experiments.episode.run_episode` calls:
+The episodes stay ordinary :func:`~vaicam.rollout.episode.run_episode` calls:
 each runs in its own greenlet (`greenlet <https://greenlet.readthedocs.io>`_, the
 coroutine library under gevent and SQLAlchemy) with a proxy predictor. When an
 episode's optimizer calls ``predict_force``, the proxy files the request and

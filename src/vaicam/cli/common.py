@@ -1,0 +1,99 @@
+"""What the sub-commands share: the one-line-error parser, episode and worker flags, configs."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vaicam.config import VaicamConfig
+from vaicam.errors import VaicamError
+from vaicam.registry import NAMES, help_text
+from vaicam.rollout.faults import FAULT_KINDS, FaultSpec, FaultSpecError, parse_fault
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse that reports errors in one line with exit status 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        self.exit(2, f"vaicam: error: {message} (see '{self.prog} --help')\n")
+
+
+def add_episode_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("episode (defaults: the built-in config or --config)")
+    g.add_argument("--controller", choices=NAMES, help=help_text())
+    g.add_argument("--model", type=Path, help="model folder from 'vaicam train' (learned "
+                                              "controllers)")
+    g.add_argument("--speed", type=float, help="tangential speed [m/s]; 0 = static waypoint")
+    g.add_argument("--length", type=float, help="line length [m] (<= 1.2 at x = 0.45 m)")
+    g.add_argument("--force-mean", type=float, help="force reference mean m [N]")
+    g.add_argument("--force-amp", type=float, help="force reference amplitude a [N]")
+    g.add_argument("--force-freq", type=float, help="force reference frequency f [Hz]")
+    g.add_argument("--force-phase", type=float, help="force reference phase [rad]")
+    g.add_argument("--seed", type=int, help="seed of the sensor noise")
+    p.add_argument("--config", type=Path, help="JSON file shaped like config.json (partial ok)")
+
+
+EPISODE_FLAGS = {"controller": "controller", "speed": "speed_mps", "length": "length_m",
+                 "force_mean": "force_mean_n", "force_amp": "force_amp_n",
+                 "force_freq": "force_freq_hz", "force_phase": "force_phase_rad", "seed": "seed"}
+
+
+def resolve_config(args: argparse.Namespace) -> VaicamConfig:
+    """Defaults <- --config file <- command-line flags, validated."""
+    from vaicam.config import default_config, from_dict, load_config_file
+
+    cfg = load_config_file(args.config) if getattr(args, "config", None) else default_config()
+    changes = {key: getattr(args, flag) for flag, key in EPISODE_FLAGS.items()
+               if getattr(args, flag, None) is not None}
+    return from_dict({"episode": changes}, cfg) if changes else cfg
+
+
+def add_workers_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local worker processes (default) or Ray (pip install 'vaicam[ray]')")
+    p.add_argument("--ray-address", default=None,
+                   help="join an existing Ray cluster (default: start a local one)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def executor_of(args: argparse.Namespace):
+    """The episode executor chosen on the command line (None = local processes)."""
+    if args.executor == "local" and args.ray_address is None:
+        return None
+    from vaicam.runner import get_executor
+
+    return get_executor(args.executor, positive_workers(args), args.ray_address)
+
+
+def positive_workers(args: argparse.Namespace) -> int | None:
+    if args.workers is not None and args.workers < 1:
+        raise VaicamError(f"--workers must be >= 1, got {args.workers}")
+    return args.workers
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def add_fault_argument(parser: argparse.ArgumentParser) -> None:
+    """``--fault SPEC`` (repeatable) on a subcommand; parsed into :class:`FaultSpec`."""
+    parser.add_argument("--fault", action="append", default=[], type=_fault_arg,
+                        metavar="SPEC",
+                        help="inject a fault, e.g. dropout:start=2.0,steps=20 (repeatable; "
+                             "kinds: " + ", ".join(FAULT_KINDS) + "; see "
+                             "vaicam.rollout.faults)")
+
+
+def _fault_arg(text: str) -> FaultSpec:
+    try:
+        return parse_fault(text)
+    except FaultSpecError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

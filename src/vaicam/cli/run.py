@@ -1,0 +1,102 @@
+"""``vaicam simulate``, ``vaicam collect`` and ``vaicam train``: one episode, a dataset, a model."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vaicam.cli.common import (
+    add_episode_flags,
+    add_fault_argument,
+    add_workers_flags,
+    executor_of,
+    positive_workers,
+    resolve_config,
+)
+from vaicam.version import __version__
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from vaicam.config import to_dict
+    from vaicam.control.builders import make_residual_controller
+    from vaicam.data.episodes import write_episode
+    from vaicam.experiments.plots import plot_episode
+    from vaicam.io import atomic_write_json, ensure_writable_dir
+    from vaicam.rollout.episode import run_episode
+
+    cfg = resolve_config(args)
+    out = ensure_writable_dir(args.out)
+    optimizer, layout = make_residual_controller(cfg, args.model)
+    res = run_episode(cfg, optimizer=optimizer, layout=layout, progress=not args.no_progress,
+                      faults=args.fault)
+    write_episode(out / "episode.parquet", res.columns,
+                  metadata={"controller": cfg.episode.controller, "version": __version__})
+    atomic_write_json(out / "config.json", to_dict(cfg))
+    atomic_write_json(out / "metrics.json", res.metrics)
+    m = res.metrics
+    if args.plot:
+        plot_episode(res.columns, out / "episode.png",
+                     title=f"{m['controller']} at {m['speed_mps']} m/s: RMSE {m['rmse_n']:.3f} N")
+    print(f"{m['controller']}: rmse {m['rmse_n']:.4f} N, max f_z {m['max_f_z_n']:.2f} N, "
+          f"status {m['status']}, {m['steps']} steps in {m['wall_time_s']:.2f} s "
+          f"({m['realtime_factor']:.1f}x real time) -> {out}")
+    return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from vaicam.rollout.collect import collect
+
+    cfg = resolve_config(args)
+    m = collect(args.protocol, args.profile, args.out, seed=args.seed_dataset,
+                workers=positive_workers(args), cfg=cfg, progress=not args.no_progress,
+                executor=executor_of(args))
+    print(f"collected {m['n_episodes']} episodes ({m['total_rows']} rows) -> {args.out}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from vaicam.ma.pipeline import train_model
+
+    cfg = resolve_config(args)
+    if args.epochs is not None:
+        from vaicam.config import override
+
+        cfg = override(cfg, "ensemble", epochs=args.epochs)
+    h = train_model(args.data, args.state, args.out, cfg=cfg, seed=args.seed_model,
+                    progress=not args.no_progress)
+    print(f"trained {args.state} ensemble on {h['n_train']} transitions: best val loss "
+          f"{h['best_val_loss']:.4g} at epoch {h['best_epoch'] + 1}, {h['wall_time_s']:.1f} s "
+          f"-> {args.out}")
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``simulate``, ``collect`` and ``train`` to the ``vaicam`` subparsers."""
+    s = sub.add_parser("simulate", help="run one episode and save its trace and metrics")
+    add_episode_flags(s)
+    s.add_argument("--out", type=Path, required=True, help="output folder")
+    s.add_argument("--plot", action="store_true", help="also write episode.png")
+    s.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_fault_argument(s)
+    s.set_defaults(func=cmd_simulate)
+
+    c = sub.add_parser("collect", help="collect a dataset with the base controller (DFC)")
+    c.add_argument("--protocol", choices=("sma", "dma", "dma_surf", "test"), required=True)
+    c.add_argument("--profile", choices=("quick", "paper"), default="paper")
+    c.add_argument("--out", type=Path, required=True, help="dataset folder")
+    c.add_argument("--seed", dest="seed_dataset", type=int, default=0, help="protocol seed")
+    c.add_argument("--config", type=Path, help="JSON config (plant, gains ...)")
+    add_workers_flags(c)
+    c.set_defaults(func=cmd_collect)
+
+    t = sub.add_parser("train", help="train the model-approximator ensemble on a dataset")
+    t.add_argument("--data", type=Path, required=True, help="dataset folder from vaicam collect")
+    t.add_argument("--state", choices=("sma", "dma", "dmap"), required=True,
+                   help="state layout: sma = (z, zdot, f_z), dma = (z, zdot, v, f_z), "
+                        "dmap = (z, zdot, v, y, f_z)")
+    t.add_argument("--out", type=Path, required=True, help="model folder")
+    t.add_argument("--epochs", type=int, help="override ensemble.epochs")
+    t.add_argument("--seed", dest="seed_model", type=int, default=0)
+    t.add_argument("--config", type=Path, help="JSON config (ensemble section)")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=cmd_train)

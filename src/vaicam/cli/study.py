@@ -1,0 +1,252 @@
+"""The study commands: ``experiment``, ``reproduce``, ``bench``, ``faults`` and the tunings."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from vaicam.cli.common import (
+    add_fault_argument,
+    add_workers_flags,
+    executor_of,
+    positive_workers,
+    resolve_config,
+)
+from vaicam.errors import ConfigError
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from vaicam.io import ensure_writable_dir
+
+    if args.which == "extensions":
+        return cmd_extensions(args)
+    missing = [f"--{k}" for k in ("sma", "dma", "test") if getattr(args, k) is None]
+    if missing:
+        raise ConfigError(f"experiment {args.which} needs {' '.join(missing)} "
+                          "(model and dataset folders, e.g. from 'vaicam reproduce')")
+    ensure_writable_dir(args.out)
+    if args.which == "ma":
+        from vaicam.experiments.experiment_ma import run_experiment_ma
+        from vaicam.experiments.report import ma_table_markdown
+
+        ma = run_experiment_ma(args.sma, args.dma, args.test, args.out)
+        print(ma_table_markdown(ma))
+    else:
+        from vaicam.experiments.experiment_control import run_experiment_control
+        from vaicam.experiments.report import control_table_markdown
+
+        control = run_experiment_control(args.sma, args.dma, args.test, args.out,
+                                         workers=positive_workers(args),
+                                         progress=not args.no_progress,
+                                         executor=executor_of(args))
+        print(control_table_markdown(control))
+    print(f"-> {args.out}")
+    return 0
+
+
+def cmd_extensions(args: argparse.Namespace) -> int:
+    from vaicam.experiments.experiment_ext import (
+        EXT_CONTROLLERS,
+        extensions_table_markdown,
+        run_experiment_extensions,
+    )
+    from vaicam.io import ensure_writable_dir
+
+    ensure_writable_dir(args.out)
+    models = {k: v for k, v in (("sma", args.sma), ("dma", args.dma)) if v is not None}
+    ctrls = tuple(args.controllers.split(",")) if args.controllers else EXT_CONTROLLERS
+    ext = run_experiment_extensions(args.profile, args.out, cfg=resolve_config(args),
+                                    models=models, workers=positive_workers(args),
+                                    progress=not args.no_progress, executor=executor_of(args),
+                                    controllers=ctrls)
+    print(extensions_table_markdown(ext))
+    print(f"-> {args.out}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from vaicam.experiments.reproduce import reproduce
+
+    cfg = resolve_config(args)
+    reproduce(args.profile, args.out, seed=args.seed_dataset, workers=positive_workers(args),
+              fresh=args.fresh, cfg=cfg, progress=not args.no_progress,
+              executor=executor_of(args), extensions=args.extensions)
+    print(f"report: {Path(args.out) / 'report.md'}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from vaicam.experiments.bench import format_report, run_bench
+    from vaicam.io import atomic_write_json
+
+    report = run_bench(args.model)
+    print(format_report(report))
+    if args.out:
+        atomic_write_json(args.out, report)
+        print(f"-> {args.out}")
+    return 0
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    from vaicam.config import load_config_file
+    from vaicam.experiments.campaign import fmt_value, run_campaign
+
+    positive_workers(args)
+    cfg = load_config_file(args.config) if args.config else None
+    faults = ["none", *(str(f) for f in args.fault)] if args.fault else None
+    result = run_campaign(args.out, seeds=args.seeds, profile=args.profile, sma=args.sma,
+                          dma=args.dma, workers=args.workers, faults=faults,
+                          controllers=args.controllers, progress=not args.no_progress,
+                          epochs=args.epochs, cfg=cfg)
+    s = result["summary"]
+    print(f"fault campaign: {s['survived']}/{s['total']} cases survived, slowest time to "
+          f"fallback {fmt_value(s['slowest_time_to_fallback_ms'])} ms ({s['slowest_case']}) "
+          f"-> {Path(args.out) / 'faults.md'}")
+    return 0
+
+
+def _campaign_controllers(text: str) -> list[str]:
+    from vaicam.experiments.campaign import CONTROLLERS
+
+    names = [c.strip() for c in text.split(",") if c.strip()]
+    bad = [c for c in names if c not in CONTROLLERS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"controllers must be a comma-separated subset of "
+                                         f"{', '.join(CONTROLLERS)}, got {text!r}")
+    return names
+
+
+def cmd_tune_hybrid(args: argparse.Namespace) -> int:
+    from vaicam.config import default_config, load_config_file
+    from vaicam.experiments.tune_hybrid import tune_hybrid
+    from vaicam.io import atomic_write_json
+
+    positive_workers(args)
+    cfg = load_config_file(args.config) if args.config else default_config()
+    grid = dict(args.grid) if args.grid else None
+    rep = tune_hybrid(args.profile, args.seed, grid, cfg, args.max_duration, args.workers,
+                      progress=not args.no_progress)
+    atomic_write_json(args.out, rep)
+    b = rep["best"]
+    gains = ", ".join(f"{k} = {v:g}" for k, v in b["gains"].items())
+    print(f"tune-hybrid: {len(rep['results'])} grid points x {len(rep['plans'])} DMA training "
+          f"plans in {rep['wall_time_s']:.0f} s; best {gains}: mean RMSE "
+          f"{b['rmse_mean_n']:.4f} N -> {args.out}")
+    return 0
+
+
+def _grid_arg(text: str) -> tuple[str, tuple[float, ...]]:
+    try:
+        name, vals = text.split("=", 1)
+        return name.strip(), tuple(float(v) for v in vals.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FIELD=v1,v2,..., got {text!r}") from None
+
+
+def cmd_tune_plus(args: argparse.Namespace) -> int:
+    from vaicam.experiments.tune_plus import tune_vaicam_plus
+
+    res = tune_vaicam_plus(args.model, args.out, test_dir=args.test,
+                           progress=not args.no_progress)
+    print(f"tune-plus: chosen {res['chosen']} {res['chosen_optimizer_plus']} -> {args.out}")
+    return 0
+
+
+def cmd_dfc_gain(args: argparse.Namespace) -> int:
+    from vaicam.experiments.dfc_gain import dfc_gain_sweep, to_markdown
+    from vaicam.io import atomic_write_json
+
+    r = dfc_gain_sweep(args.model)
+    print(to_markdown(r))
+    if args.out:
+        atomic_write_json(args.out, r)
+        print(f"-> {args.out}")
+    return 0
+
+
+def register(sub) -> None:
+    """Add the study commands to the ``vaicam`` subparsers."""
+    from vaicam.experiments.campaign import CAMPAIGN_LINES, CONTROLLERS
+
+    e = sub.add_parser("experiment", help="Experiment I (ma), II (control) or III (extensions)",
+                       description="ma / control need --sma --dma --test; extensions "
+                       "(bound, hybrid, VAICAM+, DMA-P, unseen and variable surfaces) "
+                       "collects and trains what it needs under OUT unless --sma/--dma "
+                       "are given")
+    e.add_argument("which", choices=("ma", "control", "extensions"))
+    e.add_argument("--sma", type=Path, help="SMA model folder")
+    e.add_argument("--dma", type=Path, help="DMA model folder")
+    e.add_argument("--test", type=Path, help="test dataset folder (ma, control)")
+    e.add_argument("--out", type=Path, required=True)
+    e.add_argument("--profile", choices=("quick", "paper"), default="quick",
+                   help="extensions: size of the study (default quick)")
+    e.add_argument("--controllers", default=None,
+                   help="extensions: comma-separated subset (default: all)")
+    e.add_argument("--config", type=Path, help="JSON config applied to every episode")
+    add_workers_flags(e)
+    e.set_defaults(func=cmd_experiment)
+
+    r = sub.add_parser("reproduce", help="the whole study: datasets, models, Experiments I+II")
+    r.add_argument("--profile", choices=("quick", "paper"), default="paper")
+    r.add_argument("--out", type=Path, default=Path("results/paper"))
+    r.add_argument("--fresh", action="store_true", help="delete OUT and start over")
+    r.add_argument("--seed", dest="seed_dataset", type=int, default=0)
+    r.add_argument("--config", type=Path, help="JSON config applied to every stage")
+    r.add_argument("--extensions", action="store_true",
+                   help="also run Experiment III (vaicam experiment extensions) on the same "
+                        "profile and models, as a section of report.md")
+    add_workers_flags(r)
+    r.set_defaults(func=cmd_reproduce)
+
+    b = sub.add_parser("bench", help="time physics, DFC loop and the VAICAM control step")
+    b.add_argument("--out", type=Path, help="write the report as JSON")
+    b.add_argument("--model", type=Path, help="DMA model folder (default: train a small one)")
+    b.set_defaults(func=cmd_bench)
+
+    f = sub.add_parser("faults", help="fault-injection campaign (every fault x "
+                                      "dfc/oracle/vaicam x seeds)")
+    f.add_argument("--out", type=Path, required=True, help="output folder (faults.md, .json)")
+    f.add_argument("--seeds", type=int, default=1, help="seeds per case (default 1)")
+    f.add_argument("--profile", choices=tuple(CAMPAIGN_LINES), default="quick",
+                   help="quick: 0.6 m line, paper: 1.2 m line")
+    f.add_argument("--sma", type=Path, help="SMA model folder (default: train a quick one "
+                                            "into OUT/models)")
+    f.add_argument("--dma", type=Path, help="DMA model folder (default: train a quick one)")
+    f.add_argument("--epochs", type=int, help="epochs for models trained here")
+    f.add_argument("--controllers", type=_campaign_controllers, default=list(CONTROLLERS),
+                   help="comma-separated subset of " + ",".join(CONTROLLERS))
+    add_fault_argument(f)
+    f.add_argument("--config", type=Path, help="JSON config applied to every case")
+    f.add_argument("--workers", type=int, default=None, help="worker processes (default: all)")
+    f.add_argument("--no-progress", action="store_true", help="no progress bars")
+    f.set_defaults(func=cmd_faults)
+
+    h = sub.add_parser("tune-hybrid", help="grid-search the hybrid force-impedance gains on the "
+                                           "DMA training plans")
+    h.add_argument("--out", type=Path, required=True, help="JSON file for the results")
+    h.add_argument("--profile", choices=("quick", "paper"), default="quick")
+    h.add_argument("--seed", type=int, default=0, help="DMA protocol seed")
+    h.add_argument("--grid", type=_grid_arg, action="append", metavar="FIELD=V1,V2,...",
+                   help="grid of one HybridConfig field (repeatable; default: kp x ki_hz "
+                        "as in docs/hybrid.md)")
+    h.add_argument("--max-duration", type=float, default=None,
+                   help="shorten each training plan to this many seconds")
+    h.add_argument("--config", type=Path, help="JSON config (partial ok)")
+    h.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    h.add_argument("--no-progress", action="store_true")
+    h.set_defaults(func=cmd_tune_hybrid)
+
+    p = sub.add_parser("tune-plus", help="choose the VAICAM+ variant on tuning lines "
+                                         "(docs/vaicam_plus.md; never the test set)")
+    p.add_argument("--model", type=Path, required=True, help="DMA model folder")
+    p.add_argument("--out", type=Path, required=True, help="JSON file for the results")
+    p.add_argument("--test", type=Path, default=None,
+                   help="test dataset folder whose config to use (its episodes are not read)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_tune_plus)
+
+    g = sub.add_parser("dfc-gain", help="diagnostic: the DFC at multiples of the paper's "
+                                        "integral gain next to VAICAM / VAICAM+ (tuning lines)")
+    g.add_argument("--model", type=Path, help="DMA model folder (omit: DFC only)")
+    g.add_argument("--out", type=Path, help="write the result as JSON")
+    g.set_defaults(func=cmd_dfc_gain)

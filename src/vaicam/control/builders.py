@@ -1,0 +1,90 @@
+"""Build a controller of :mod:`vaicam.registry` by name: its optimizer, layout and loop hooks.
+
+The registry says *what* each controller is; this module says how each kind is
+assembled from the control parts:
+
+``dfc``            no optimizer (the force controller's DFC alone)
+``residual``       :class:`~vaicam.control.optimizer.ResidualOptimizer` on the model's
+                   :meth:`predictor` (the checkpoint must have the controller's layout)
+``residual_plus``  :class:`~vaicam.control.optimizer_plus.VaicamPlusOptimizer` on it
+``perfect``        the same optimizer on :class:`~vaicam.control.bound.PerfectModelPredictor`
+                   (the simulator as the model; a loop hook binds it to the plant)
+``hybrid``         no optimizer; a loop hook replaces the torque law
+                   (:class:`~vaicam.control.hybrid.HybridLoop`)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from vaicam.config import VaicamConfig
+from vaicam.errors import ConfigError
+from vaicam.ma.layouts import StateLayout
+from vaicam.registry import MODEL_FREE, controller_info
+
+__all__ = ["MODEL_FREE", "loop_extensions", "make_perfect_controller",
+           "make_residual_controller"]
+
+
+def make_perfect_controller(cfg: VaicamConfig):
+    """``(optimizer, layout)`` of the perfect-model reference (kind ``perfect``)."""
+    from vaicam.control.bound import PerfectModelPredictor
+    from vaicam.control.optimizer import ResidualOptimizer
+
+    predictor = PerfectModelPredictor()
+    return ResidualOptimizer(cfg.optimizer, predictor), predictor.layout
+
+
+def make_residual_controller(cfg: VaicamConfig, model_dir: str | Path | None,
+                             model=None) -> tuple[object | None, StateLayout | None]:
+    """Return ``(optimizer, layout)`` for ``cfg.episode.controller`` (``(None, None)`` for
+    the kinds without an optimizer: their laws are built by :func:`loop_extensions`).
+
+    ``model`` may be an already loaded checkpoint (avoids re-reading it per episode).
+    """
+    info = controller_info(cfg.episode.controller)
+    if info.kind in ("dfc", "hybrid"):
+        return None, None
+    if info.kind == "perfect":
+        return make_perfect_controller(cfg)
+    from vaicam.control.optimizer import ResidualOptimizer
+    from vaicam.ma.checkpoint import load_checkpoint
+
+    if model is None:
+        if model_dir is None:
+            raise ConfigError(f"controller '{info.name}' needs --model (a '{info.layout}' "
+                              f"model from 'vaicam train --state {info.layout}')")
+        model = load_checkpoint(model_dir, expected_layout=info.layout)
+    predictor = model.predictor()
+    if info.kind == "residual_plus":
+        from vaicam.control.optimizer_plus import EnsembleRollout, VaicamPlusOptimizer
+
+        plus = cfg.optimizer_plus
+        rollout = EnsembleRollout(model) if plus.lookahead_steps > 1 else None
+        return (VaicamPlusOptimizer(cfg.optimizer, plus, predictor, rollout=rollout),
+                predictor.layout)
+    return ResidualOptimizer(cfg.optimizer, predictor), predictor.layout
+
+
+def loop_extensions(cfg: VaicamConfig, optimizer, layout, loop_hooks=()):
+    """What the closed loop adds for a controller (called once per episode).
+
+    Returns ``(optimizer, layout, hooks)``: a ``perfect`` controller without an
+    optimizer gets one built here; an optimizer whose predictor has ``bind_loop``
+    (the perfect model's) gets it as a hook; a ``hybrid`` gets its torque law's hook.
+    """
+    kind = controller_info(cfg.episode.controller).kind
+    hooks = list(loop_hooks)
+    if kind == "perfect" and optimizer is None:
+        optimizer, layout = make_perfect_controller(cfg)
+    bind = getattr(getattr(optimizer, "predictor", None), "bind_loop", None)
+    if bind is not None:
+        hooks.append(bind)
+    if kind == "hybrid":
+        if optimizer is not None:
+            raise ConfigError(f"controller {cfg.episode.controller!r} takes no residual "
+                              "optimizer")
+        from vaicam.control.hybrid import HybridLoop
+
+        hooks.append(HybridLoop(cfg).bind_loop)
+    return optimizer, layout, hooks

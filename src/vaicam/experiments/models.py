@@ -1,0 +1,71 @@
+"""The trained models a study needs: reuse finished ones, collect and train the missing ones.
+
+One rule for every study (``reproduce``, Experiment III, the fault campaign): a
+model folder counts as finished when its checkpoint loads and was trained on
+exactly the dataset next to it (:func:`model_is_complete`); anything else --
+missing, half-written, corrupted, or trained on other data -- is (re)trained.
+Models the caller gives are used as they are, after a layout check.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from vaicam.config import VaicamConfig, override, to_dict
+from vaicam.data.episodes import dataset_fingerprint
+from vaicam.errors import VaicamError
+from vaicam.ma.checkpoint import load_checkpoint
+from vaicam.ma.pipeline import train_task
+from vaicam.rollout.collect import collect, dataset_is_complete
+from vaicam.runner import run_tasks
+
+#: The data protocol each layout trains on.
+PROTOCOL_OF_LAYOUT = {"sma": "sma", "dma": "dma", "dmap": "dma_surf"}
+
+
+def model_is_complete(model_dir: str | Path, data_dir: str | Path) -> bool:
+    """True when a checkpoint in ``model_dir`` loads and was trained on ``data_dir``.
+
+    Only vaicam's own errors (a missing, incomplete or corrupted model or dataset)
+    mean "not complete"; anything else is a bug and propagates.
+    """
+    try:
+        model = load_checkpoint(model_dir)
+        return model.metadata.get("dataset_fingerprint") == dataset_fingerprint(data_dir)
+    except VaicamError:
+        return False
+
+
+def ensure_models(root: Path, layouts, data_profile: str, cfg: VaicamConfig, seed: int = 0,
+                  workers: int | None = None, progress: bool = True, executor=None,
+                  given: dict[str, str | Path] | None = None,
+                  epochs: int | None = None) -> dict[str, Path]:
+    """Model folders for ``layouts`` (names of :data:`PROTOCOL_OF_LAYOUT`).
+
+    A layout in ``given`` uses that folder (checked to load with the right layout);
+    the others are trained into ``root/models/<layout>`` on ``data_profile`` data
+    collected into ``root/data/<protocol>`` (both reused when complete), side by
+    side in worker processes, with ``cfg.ensemble`` (``epochs`` overrides its epochs).
+    """
+    given = dict(given or {})
+    out: dict[str, Path] = {}
+    todo = []
+    train_cfg = override(cfg, "ensemble", epochs=epochs) if epochs is not None else cfg
+    for name in layouts:
+        if name in given:
+            load_checkpoint(given[name], expected_layout=name)     # fail early, one line
+            out[name] = Path(given[name])
+            continue
+        proto = PROTOCOL_OF_LAYOUT[name]
+        data = root / "data" / proto
+        if not dataset_is_complete(data, proto, data_profile, seed):
+            collect(proto, data_profile, data, seed=seed, workers=workers, cfg=cfg,
+                    progress=progress, executor=executor)
+        out[name] = root / "models" / name
+        if not model_is_complete(out[name], data):
+            todo.append((str(data), name, str(out[name]), to_dict(train_cfg), seed))
+    if todo:
+        # One torch thread per model, trained side by side (see vaicam.ma.pipeline).
+        run_tasks(train_task, todo, workers=min(len(todo), workers or 2), desc="train",
+                  progress=progress)
+    return out

@@ -1,0 +1,306 @@
+"""One closed-loop episode in simulation: approach, settle, line; its record and metrics.
+
+Timeline (1 ms periods; phases of :mod:`vaicam.control.phases`):
+
+    APPROACH  tip starts ``approach_height_m`` above the table, the z setpoint
+              descends until contact is confirmed
+    SETTLE    DFC (+ residual) at the reference's initial value, ``settle_s``
+    LINE      the position reference runs (line / static waypoint / sine) with the
+              force reference ``f(tau)``; RMSE is taken here
+    STOP      only after a safety stop (force limit, workspace, or a sensor fault
+              outlasting its timeout): retract along the normal, then end
+
+Each period: the plant senses; the injector (if any) corrupts the controller's
+view; the phase clock sets the references; the control cycle
+(:class:`~vaicam.control.cycle.ControlCycle`: supervisor, approach/DFC/residual,
+force-limit and workspace checks, torque law, safety filter -- the same object a
+robot runs) computes the torque; the plant actuates; the log records the period.
+
+Safety: the controller's supervisor (``vaicam.control.supervisor``) vets every
+measurement and the model's residual; the safety layer filters every torque and
+checks the workspace and the force limit (on the force the supervisor vouches
+for: the accepted reading, or a higher one confirmed by two periods).
+After the episode the output invariants are checked on what was actually sent
+and what the plant actually did (``invariant_violations``; 0 is the goal).
+
+Faults (``faults=``, see :mod:`vaicam.rollout.faults`) corrupt only the
+controller's view of the plant (``pos``/``tw``/``f_meas`` below); the logged
+positions and ``f_z_true_n`` are the truth, ``f_z_n`` is the reading the
+controller used.
+
+The loop is the hot path: every column is preallocated for the longest possible
+episode, noise is pre-drawn, and the per-step code allocates nothing of its own
+(numpy.linalg's small temporaries inside the impedance law aside). Without
+faults the injector costs one ``is None`` test per step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vaicam.config import VaicamConfig, override
+from vaicam.control.builders import loop_extensions
+from vaicam.control.cycle import ControlCycle
+from vaicam.control.force_controller import ForceTrackingController
+from vaicam.control.impedance import CartesianImpedance
+from vaicam.control.phases import (
+    FINISHED,
+    LINE,
+    LINE_STARTS,
+    RETRACT_S,
+    STOP,
+    PhaseClock,
+    approach_timeout_s,
+)
+from vaicam.control.safety import SafetyLayer
+from vaicam.errors import VaicamError
+from vaicam.plant import panda_model as pm
+from vaicam.plant.ik import solve_tip_ik
+from vaicam.plant.plant import Plant
+from vaicam.references import LineReference, SineForce, SineReference, StaticWaypoint
+from vaicam.rollout.faults import make_injector
+from vaicam.rollout.log import EpisodeLog, true_tangential_speed
+from vaicam.rollout.metrics import episode_metrics, supervisor_metrics
+
+STOP_STATUS = {"sensor_fault": "sensor_fault_stop"}
+
+
+@dataclass
+class EpisodeResult:
+    columns: dict[str, np.ndarray]
+    metrics: dict[str, Any]
+    config: VaicamConfig
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class LoopContext:
+    """The closed loop's objects, handed once to each loop hook before the first step.
+
+    For controllers that need more than the measurements (``vaicam.control.bound``
+    steps a copy of the plant ahead; ``vaicam.control.hybrid`` replaces the torque
+    law in contact). The arrays are the loop's own (read them, do not write them);
+    ``k`` is the current step index (set at the start of each step). A hook may set
+    ``torque_law``: ``law(f_ref_n, tau_out)`` then computes the joint torque instead
+    of the impedance law until a stop (the retract stays impedance), and the torque
+    still passes the safety filter.
+    """
+
+    plant: Plant
+    impedance: CartesianImpedance
+    safety: SafetyLayer
+    controller: ForceTrackingController
+    pos_d: np.ndarray
+    twist_d: np.ndarray
+    rot_des: np.ndarray
+    noise: np.ndarray
+    pos: np.ndarray
+    twist: np.ndarray
+    k: int = 0
+    torque_law: Any = None
+
+
+def build_position_reference(cfg: VaicamConfig, motion: str = "line", **kw):
+    """The episode's position reference from ``cfg.episode`` (or explicit ``kw``)."""
+    e = cfg.episode
+    if motion == "sine":
+        return SineReference(e.line_x_m, e.line_y_center_m, kw["amplitude_m"], kw["freq_hz"],
+                             kw["duration_s"])
+    if motion == "static" or e.speed_mps == 0.0:
+        return StaticWaypoint(kw.get("x_m", e.line_x_m), kw.get("y_m", e.line_y_center_m),
+                              kw.get("duration_s", e.static_duration_s))
+    return LineReference(e.line_x_m, e.line_y_center_m - e.length_m / 2, 0.0, 1.0,
+                         e.length_m, e.speed_mps, e.accel_mps2)
+
+
+def start_configuration(plant: Plant, x_m: float, y_m: float, z_m: float) -> tuple:
+    """Joint angles with the tip at (x, y, z) pointing down, and the desired rotation.
+
+    Solved afresh for every episode (a few ms): an episode must not depend on what
+    ran before it in the same process, or datasets would depend on the worker count.
+    """
+    _, rot_down = plant.tip_pose(pm.HOME_Q)
+    q_guess = pm.HOME_Q.copy()
+    q_guess[0] = math.atan2(y_m, x_m)
+    return solve_tip_ik(plant.model, np.array([x_m, y_m, z_m]), rot_down, q_guess), rot_down
+
+
+def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | None = None,
+                optimizer=None, layout=None, progress: bool = False,
+                plant: Plant | None = None, faults=None, input_stats=None,
+                loop_hooks=()) -> EpisodeResult:
+    """Simulate one episode and return its per-step columns and metrics.
+
+    Args:
+        cfg: resolved configuration (``cfg.episode`` describes the default line).
+        position_ref: a reference from :mod:`vaicam.references` (default: from cfg).
+        force_ref: force reference (default: the sine of ``cfg.episode``).
+        optimizer, layout: a residual optimizer and its model's state layout
+            (ORACLE / VAICAM); None for the DFC.
+        progress: show a progress bar (simulated seconds).
+        plant: reuse an existing plant (same ``cfg.plant``) to skip model compilation.
+        faults: fault specs to inject (strings such as ``"dropout:steps=20"`` or
+            :class:`~vaicam.rollout.faults.FaultSpec`); None = nominal.
+        input_stats: the model's training statistics for the supervisor's
+            out-of-distribution check (default: from the optimizer's predictor).
+        loop_hooks: callables ``hook(ctx: LoopContext)`` run once before the first step;
+            the ``bound`` and ``hybrid`` controllers add theirs
+            (:func:`vaicam.control.builders.loop_extensions`).
+    """
+    inj = None
+    if faults:
+        inj = make_injector(faults, cfg.plant.timestep_s, seed=cfg.episode.seed)
+        for spec in inj.episode_level:      # ood_speed: the line itself changes
+            if position_ref is not None:
+                raise VaicamError(f"fault {spec} needs the episode's own line reference "
+                                  "(no explicit position_ref)")
+            cfg = override(cfg, "episode", speed_mps=spec.params["speed"])
+    e = cfg.episode
+    pos_ref = position_ref if position_ref is not None else build_position_reference(cfg)
+    f_ref_fn = force_ref if force_ref is not None else SineForce(
+        e.force_mean_n, e.force_amp_n, e.force_freq_hz, e.force_phase_rad)
+    if plant is None:
+        plant = Plant(cfg.plant, seed=e.seed)
+    x0, y0 = pos_ref.start()
+    z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
+    z0 = z_surface + cfg.dfc.approach_height_m
+    q0, rot_des = start_configuration(plant, x0, y0, z0)
+    plant.reset(q0, seed=e.seed)
+    optimizer, layout, hooks = loop_extensions(cfg, optimizer, layout, loop_hooks)
+    if inj is not None:
+        optimizer = inj.bind(plant, optimizer)
+    cycle = ControlCycle(cfg, optimizer, layout, input_stats, pm.JOINT_DAMPING)
+    cycle.reset(z0, q0, plant.data.qfrc_bias[:7])
+    if e.exploration_m > 0 and optimizer is None:
+        cycle.force.exploration = exploration_signal(cfg, n_steps_upper_bound(cfg, pos_ref,
+                                                                               plant.dt))
+    cycle.pos_d[:] = (x0, y0, z0)
+    cycle.rot_des[:] = rot_des
+    try:
+        return _rollout(cfg, plant, cycle, pos_ref, f_ref_fn, inj, hooks, progress)
+    finally:
+        if inj is not None:
+            inj.finish()
+
+
+def _bind_hooks(hooks, plant: Plant, cycle: ControlCycle, noise: np.ndarray, pos: np.ndarray,
+                tw: np.ndarray) -> LoopContext | None:
+    """Hand the loop's objects to each hook; a hook's torque law goes to the cycle."""
+    if not hooks:
+        return None
+    ctx = LoopContext(plant, cycle.impedance, cycle.safety, cycle.force, cycle.pos_d,
+                      cycle.twist_d, cycle.rot_des, noise, pos, tw)
+    for hook in hooks:
+        hook(ctx)
+    cycle.torque_law = ctx.torque_law
+    return ctx
+
+
+def _rollout(cfg: VaicamConfig, plant: Plant, cycle: ControlCycle, pos_ref, f_ref_fn, inj,
+             hooks, progress: bool) -> EpisodeResult:
+    """The closed loop of :func:`run_episode` (hot path)."""
+    dt = plant.dt
+    tau0 = cycle.safety.last_tau.copy()
+    n_max = n_steps_upper_bound(cfg, pos_ref, dt)
+    log = EpisodeLog(n_max, cycle.pos_d[2])
+    noise = plant.noise_block(n_max)
+    clock = PhaseClock.for_episode(cfg, pos_ref.duration_s)
+    pos_d, twist_d = cycle.pos_d, cycle.twist_d
+    p2, v2, tau = np.zeros(2), np.zeros(2), np.zeros(7)
+    st = plant.state
+    # The controller's view of the tip: the plant's own arrays, or the injector's copies.
+    pos = inj.pos if inj is not None else st.tip_pos_m
+    tw = inj.twist if inj is not None else st.tip_twist
+    ctx = _bind_hooks(hooks, plant, cycle, noise, pos, tw)
+    ctrl = cycle.force
+    status = "completed"
+    f_hold = f_ref_fn(0.0)
+    bar = _progress_bar(progress, n_max * dt)
+    wall0 = time.perf_counter()
+    k = 0
+    for k in range(n_max):  # noqa: B007 - k is used after the loop
+        t = k * dt
+        if ctx is not None:
+            ctx.k = k
+        plant.sense(noise[k])
+        f_meas = st.f_z_n if inj is None else inj.apply(k, st)
+        v_tan = math.hypot(tw[0], tw[1])
+        # ---- phase and references
+        event = clock.advance(t, ctrl.in_contact_mode)
+        if event == FINISHED:
+            break
+        ph = clock.phase
+        if ph == LINE:
+            if event == LINE_STARTS and inj is not None:
+                inj.line_started(k)
+            pos_ref.eval(clock.line_s, p2, v2)
+            pos_d[0], pos_d[1] = p2[0], p2[1]
+            twist_d[0], twist_d[1] = v2[0], v2[1]
+            f_ref = f_ref_fn(clock.line_s)
+        else:
+            f_ref = 0.0 if ph == STOP else f_hold
+        # ---- control (the supervisor vets the measurement), the limits, the torque
+        trip = cycle.command(pos, tw, v_tan, f_meas, f_ref)
+        if trip is not None:
+            status = STOP_STATUS.get(trip, f"{trip}_stop")
+            clock.stop(t)
+        cycle.torque(pos, st.tip_rot, tw, st.q, st.qd, st.jac, st.mass_matrix, st.bias_nm,
+                     tau, st.minv_jac_t, f_ref)
+        plant.actuate(tau)
+        # ---- log (true state at the start of step k, command of step k)
+        log.record(k, t, st, v_tan if inj is None else true_tangential_speed(st), f_ref,
+                   cycle, clock.phase, tau, inj is not None and inj.active)
+        if bar is not None and k % 1000 == 0:
+            bar.update(1000 * dt)
+    else:
+        k = n_max
+    if bar is not None:
+        bar.close()
+    wall = time.perf_counter() - wall0
+    out = log.columns(k)
+    metrics = episode_metrics(out, cfg, status, wall, cycle.safety, ctrl)
+    metrics.update(supervisor_metrics(out, cfg, log.tau[:k], tau0, cycle.safety, ctrl, inj, dt))
+    return EpisodeResult(out, metrics, cfg)
+
+
+def n_steps_upper_bound(cfg: VaicamConfig, pos_ref, dt: float) -> int:
+    """Longest possible episode in steps (approach timeout + settle + motion + retract)."""
+    total = approach_timeout_s(cfg) + cfg.dfc.settle_s + pos_ref.duration_s + RETRACT_S
+    return int(math.ceil(total / dt)) + 2
+
+
+def exploration_signal(cfg: VaicamConfig, n: int) -> np.ndarray:
+    """Random piecewise-constant residual in [-b, b] with random hold times (data collection).
+
+    The MA must learn how the next force responds to the commanded setpoint; with
+    the DFC alone the setpoint is a slow function of the force, so the data would
+    not show that response. Seeded by the episode seed (independent stream).
+    """
+    e = cfg.episode
+    rng = np.random.default_rng([e.seed, 0xE7])
+    lo, hi = (max(1, round(h / cfg.plant.timestep_s)) for h in e.exploration_hold_s)
+    out = np.empty(n)
+    k = 0
+    while k < n:
+        hold = int(rng.integers(lo, hi + 1))
+        out[k:k + hold] = rng.uniform(-e.exploration_m, e.exploration_m)
+        k += hold
+    return out
+
+
+def _progress_bar(enabled: bool, total_s: float):
+    if not enabled:
+        return None
+    import sys
+
+    from tqdm import tqdm
+
+    if not sys.stderr.isatty():
+        return None
+    return tqdm(total=round(total_s, 1), unit="sim s", desc="episode", leave=False,
+                bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}<{remaining}]")
