@@ -307,3 +307,22 @@ def test_same_seed_is_bit_identical_across_runs_and_worker_counts(campaign):
         {k: v for k, v in b.metrics.items() if k not in drop}
     other = _run(["spike:start=0.5,value=50"], override(cfg, "episode", seed=1))
     assert not np.array_equal(other.columns["f_z_n"], a.columns["f_z_n"])
+
+
+def test_model_faults_keep_the_optimizer_class_and_settings():
+    """A model fault wraps the model, not the method: VAICAM+ stays VAICAM+."""
+    from vaicam.config import OptimizerConfig, OptimizerPlusConfig
+    from vaicam.control.analytic_model import SpringForcePredictor
+    from vaicam.control.optimizer_plus import VaicamPlusOptimizer
+    from vaicam.ma.layouts import DMA
+    from vaicam.plant.plant import Plant
+    from vaicam.rollout.faults import FaultyPredictor, make_injector
+
+    plus = OptimizerPlusConfig(bleed_rate_hz=7.0)
+    opt = VaicamPlusOptimizer(OptimizerConfig(search="dense"), plus, SpringForcePredictor(DMA),
+                              coarse_points=5)
+    inj = make_injector(["nan_model:steps=5"], 0.001)
+    bound = inj.bind(Plant(default_config().plant), opt)
+    assert type(bound) is VaicamPlusOptimizer and bound is not opt
+    assert isinstance(bound.predictor, FaultyPredictor) and bound.predictor.inner is opt.predictor
+    assert bound.bleed_rate_hz == 7.0 and bound.cfg.search == "dense"

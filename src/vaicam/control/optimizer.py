@@ -138,6 +138,8 @@ class ResidualOptimizer:
         self.cfg = cfg
         self.predictor = predictor
         self._predict = predictor.predict_force
+        self._search_kw = {"coarse_points": coarse_points, "max_refine_passes": max_refine_passes,
+                           "warm_start": warm_start}
         self._n = n
         self._c0 = (n - 1) // 2
         self._rho_m = float(cfg.rho_m)
@@ -186,6 +188,11 @@ class ResidualOptimizer:
         self.reset()
 
     # ------------------------------------------------------------------ state
+    def with_predictor(self, predictor: ForcePredictor) -> ResidualOptimizer:
+        """A new optimizer with this one's settings on another ``predictor`` (e.g. a
+        fault-injecting wrapper of this one's); subclasses keep their own settings."""
+        return ResidualOptimizer(self.cfg, predictor, **self._search_kw)
+
     def reset(self) -> None:
         """Forget the previous decision: ``r*(k-1) = 0`` and no ``x_c*(k-1)`` yet.
 

@@ -254,6 +254,11 @@ class VaicamPlusOptimizer(ResidualOptimizer):
             self._fi = predictor.layout.force_index
             self._zi = predictor.layout.state_columns.index("z_m")
 
+    def with_predictor(self, predictor: ForcePredictor) -> VaicamPlusOptimizer:
+        """A new VAICAM+ optimizer with this one's settings on another ``predictor``."""
+        return VaicamPlusOptimizer(self.cfg, self.plus, predictor, rollout=self.rollout,
+                                   **self._search_kw)
+
     def shift_previous(self, delta_m: float) -> None:
         """Move ``r*(k-1)`` by ``delta_m`` (not snapped to the grid); ``x_c*(k-1)`` stays.
 

@@ -279,10 +279,10 @@ class FaultInjector:
         self._plant = plant
         self._table_z0 = float(plant.model.geom_pos[plant.table_geom][2])
         if optimizer is not None and any(s.kind in MODEL_KINDS for s in self.specs):
-            from vaicam.control.optimizer import ResidualOptimizer
-
+            # The same optimizer (class and settings: VAICAM+ stays VAICAM+) on the
+            # corrupting wrapper of its model.
             self._predictor = FaultyPredictor(optimizer.predictor, self.seed)
-            optimizer = ResidualOptimizer(optimizer.cfg, self._predictor)
+            optimizer = optimizer.with_predictor(self._predictor)
         return optimizer
 
     def line_started(self, k: int) -> None:
