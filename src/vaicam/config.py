@@ -33,7 +33,7 @@ def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """MuJoCo scene: Panda + stick tool with spherical tip + table (SPEC.md section 2)."""
+    """MuJoCo scene: Panda + stick tool with spherical tip + table (docs/design.md section 3)."""
 
     timestep_s: float = _f(0.001, lo=1e-4, hi=0.005, doc="physics and control period (1 kHz)")
     robot_model: str = _f("builtin", choices=("builtin", "menagerie"),

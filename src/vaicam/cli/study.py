@@ -166,8 +166,12 @@ def cmd_dfc_gain(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     """Add the study commands to the ``vaicam`` subparsers."""
-    from vaicam.experiments.campaign import CAMPAIGN_LINES, CONTROLLERS
+    for add in (_add_experiment, _add_reproduce, _add_bench, _add_faults, _add_tune_hybrid,
+                _add_tune_plus, _add_dfc_gain):
+        add(sub)
 
+
+def _add_experiment(sub) -> None:
     e = sub.add_parser("experiment", help="Experiment I (ma), II (control) or III (extensions)",
                        description="ma / control need --sma --dma --test; extensions "
                        "(bound, hybrid, VAICAM+, DMA-P, unseen and variable surfaces) "
@@ -186,6 +190,8 @@ def register(sub) -> None:
     add_workers_flags(e)
     e.set_defaults(func=cmd_experiment)
 
+
+def _add_reproduce(sub) -> None:
     r = sub.add_parser("reproduce", help="the whole study: datasets, models, Experiments I+II")
     r.add_argument("--profile", choices=("quick", "paper"), default="paper")
     r.add_argument("--out", type=Path, default=Path("results/paper"))
@@ -198,10 +204,16 @@ def register(sub) -> None:
     add_workers_flags(r)
     r.set_defaults(func=cmd_reproduce)
 
+
+def _add_bench(sub) -> None:
     b = sub.add_parser("bench", help="time physics, DFC loop and the VAICAM control step")
     b.add_argument("--out", type=Path, help="write the report as JSON")
     b.add_argument("--model", type=Path, help="DMA model folder (default: train a small one)")
     b.set_defaults(func=cmd_bench)
+
+
+def _add_faults(sub) -> None:
+    from vaicam.experiments.campaign import CAMPAIGN_LINES, CONTROLLERS
 
     f = sub.add_parser("faults", help="fault-injection campaign (every fault x "
                                       "dfc/oracle/vaicam x seeds)")
@@ -221,6 +233,8 @@ def register(sub) -> None:
     f.add_argument("--no-progress", action="store_true", help="no progress bars")
     f.set_defaults(func=cmd_faults)
 
+
+def _add_tune_hybrid(sub) -> None:
     h = sub.add_parser("tune-hybrid", help="grid-search the hybrid force-impedance gains on the "
                                            "DMA training plans")
     h.add_argument("--out", type=Path, required=True, help="JSON file for the results")
@@ -236,6 +250,8 @@ def register(sub) -> None:
     h.add_argument("--no-progress", action="store_true")
     h.set_defaults(func=cmd_tune_hybrid)
 
+
+def _add_tune_plus(sub) -> None:
     p = sub.add_parser("tune-plus", help="choose the VAICAM+ variant on tuning lines "
                                          "(docs/vaicam_plus.md; never the test set)")
     p.add_argument("--model", type=Path, required=True, help="DMA model folder")
@@ -245,6 +261,8 @@ def register(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_tune_plus)
 
+
+def _add_dfc_gain(sub) -> None:
     g = sub.add_parser("dfc-gain", help="diagnostic: the DFC at multiples of the paper's "
                                         "integral gain next to VAICAM / VAICAM+ (tuning lines)")
     g.add_argument("--model", type=Path, help="DMA model folder (omit: DFC only)")

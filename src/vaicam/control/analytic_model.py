@@ -4,7 +4,7 @@ Both implement :class:`vaicam.ma.layouts.ForcePredictor`, so the residual
 optimizer (:mod:`vaicam.control.optimizer`) can be exercised, tested and timed
 without a trained model approximator.
 
-Physics of the stand-in (SPEC.md sections 3 and 7): in contact, the Cartesian
+Physics of the stand-in (docs/design.md sections 7, 8 and 17): in contact, the Cartesian
 impedance controller pulls the tip towards the z setpoint ``z_cmd`` with the
 stiffness ``K_d,z = 1700 N/m``. With the setpoint below the surface (z points up,
 so pressing harder means a *lower* setpoint) the steady normal force is the

@@ -169,6 +169,34 @@ class HybridForceImpedance:
         i0 = (1.0 + self.cfg.kp) * (f_meas_n - f_ref_n)
         self.integral_n = min(max(i0, -lim), lim) if math.isfinite(i0) else 0.0
 
+    def _update_jdot_qd(self, jac: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """``Jdot qd`` by a backward difference of J over one period (0 in the first)."""
+        jdqd = self._jdqd
+        if self._j_valid:
+            np.subtract(jac, self._j_prev, out=self._jd)
+            np.matmul(self._jd, qd, out=jdqd)
+            jdqd *= 1.0 / self.dt
+        else:
+            jdqd[:] = 0.0
+        self._j_prev[:] = jac
+        self._j_valid = True
+        return jdqd
+
+    def _commanded_force(self, f_meas_n: float, f_ref_n: float, hold: bool) -> float:
+        """Force law (4)-(5): feed-forward + PI on the force error, bounded [N]."""
+        c = self.cfg
+        ef = f_ref_n - f_meas_n
+        integ = self.integral_n
+        if not hold:
+            integ += c.ki_hz * ef * self.dt
+            lim = c.integral_limit_n
+            integ = min(max(integ, -lim), lim) if math.isfinite(integ) else 0.0
+            self.integral_n = integ
+        f_c = f_ref_n + c.kp * ef + integ
+        f_c = min(max(f_c, 0.0), self.f_max_n) if math.isfinite(f_c) else math.nan
+        self.f_cmd_n = f_c
+        return f_c
+
     def torque(self, pos: np.ndarray, rot: np.ndarray, twist: np.ndarray,
                pos_des: np.ndarray, rot_des: np.ndarray, twist_des: np.ndarray,
                acc_des: np.ndarray, q: np.ndarray, qd: np.ndarray, jac: np.ndarray,
@@ -200,16 +228,7 @@ class HybridForceImpedance:
         a += self._reg
         impedance_wrench(self.stiffness, self.damping, self.critical, self.icfg.damping_ratio,
                          a, e, ve, self._d, self._tmp6, h)      # impedance wrench, (3)
-        # Jdot qd by a backward difference of J over one period.
-        jdqd = self._jdqd
-        if self._j_valid:
-            np.subtract(jac, self._j_prev, out=self._jd)
-            np.matmul(self._jd, qd, out=jdqd)
-            jdqd *= 1.0 / self.dt
-        else:
-            jdqd[:] = 0.0
-        self._j_prev[:] = jac
-        self._j_valid = True
+        jdqd = self._update_jdot_qd(jac, qd)
         if c.motion_feedforward:
             w = self._w
             w[0] = acc_des[0]
@@ -220,18 +239,7 @@ class HybridForceImpedance:
             spd_solve(self._chol, w, self._ff)                 # Lambda (a_d - Jdot qd)
             self._ff[_Z] = 0.0
             h += self._ff
-        # Force law (4)-(5).
-        ef = f_ref_n - f_meas_n
-        integ = self.integral_n
-        if not hold:
-            integ += c.ki_hz * ef * self.dt
-            lim = c.integral_limit_n
-            integ = min(max(integ, -lim), lim) if math.isfinite(integ) else 0.0
-            self.integral_n = integ
-        f_c = f_ref_n + c.kp * ef + integ
-        f_c = min(max(f_c, 0.0), self.f_max_n) if math.isfinite(f_c) else math.nan
-        self.f_cmd_n = f_c
-        hz = -f_c - c.kd_z_nspm * twist[_Z]
+        hz = -self._commanded_force(f_meas_n, f_ref_n, hold) - c.kd_z_nspm * twist[_Z]
         if c.compensate_dynamics:
             coupling = jdqd[_Z]
             for j in (0, 1):

@@ -13,7 +13,7 @@ a residual ``r`` on a grid ``B_rho = {r_0 = -rho, ..., r_{N-1} = +rho}`` (N odd,
 
 with ``f_hat = f_z + delta_f_hat`` the model approximator's next-step normal force
 [N], ``alpha`` [N/m^2], ``beta`` [N/m]. The paper writes ``||x_c||_alpha^2``; we read
-``x_c`` in the regulariser as the residual relative to ``x_f`` (SPEC.md section 3).
+``x_c`` in the regulariser as the residual relative to ``x_f`` (docs/design.md section 9).
 'setpoint' is the ORACLE public code's variant: beta penalises the change of the
 total setpoint ``x_c* = x_f + r*``, so a moving ``x_f`` moves the kink of the beta
 term to ``x_c*(k-1) - x_f``. z points up; the predictor carries the physics (a lower
@@ -25,7 +25,7 @@ Search modes (``OptimizerConfig.search``):
 - ``'coarse_to_fine'``: the same argmin over the same grid with far fewer model
   evaluations, using the cost's structure. ``|f_ref - f_hat|`` is close to piecewise
   linear in r with a kink at the root of ``h(r) = f_hat - f_ref`` (f_hat is roughly
-  affine in the setpoint, slope ~ -1.6 N/mm, SPEC.md section 7), the beta term has
+  affine in the setpoint, slope ~ -1.6 N/mm, docs/design.md section 17), the beta term has
   its kink at ``r*(k-1)`` (or ``x_c*(k-1) - x_f``) and the alpha term is a tiny
   parabola. With a model slope far above ``beta``, the minimiser is at a grid point
   next to a kink or at ``+-rho``. The search therefore:

@@ -1,4 +1,4 @@
-"""Data-collection protocols: SMA, DMA and the 110-line test set (SPEC.md section 5).
+"""Data-collection protocols: SMA, DMA and the 110-line test set (docs/design.md section 11).
 
 Each protocol is a list of :class:`EpisodePlan` drawn from a seeded generator
 (one ``SeedSequence`` child per episode), so the same seed gives the same
@@ -24,7 +24,7 @@ dataset whatever the number of workers or the order in which episodes finish.
           sinusoidal force references m in [8, 16] N, a in [2, 6] N, f in
           [0.1, 0.5] Hz, random phase; executed with the DFC.
 
-Exploration (training data only): the SPEC's MA input is the z setpoint
+Exploration (training data only): the MA input (docs/design.md section 10) is the z setpoint
 *actually commanded*. With the DFC alone that setpoint is a slow function of
 the force, so the data would never show how the next force responds to a
 different setpoint — exactly what the optimizer asks the model. A bounded random

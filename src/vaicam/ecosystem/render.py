@@ -257,6 +257,29 @@ def _even16(n: int) -> int:
     return max(16, int(round(n / 16.0)) * 16)
 
 
+def _clip(t: np.ndarray, fps: float, start_s: float, duration_s: float | None):
+    """``(start, stop, frame times, row index of each frame)`` of a clip of the trace ``t``."""
+    from vaicam.errors import ConfigError
+
+    t_end = float(t[-1])
+    start = min(max(0.0, float(start_s)), t_end)
+    stop = t_end if duration_s is None else min(t_end, start + float(duration_s))
+    if stop <= start:
+        raise ConfigError(f"empty clip: start {start_s} s, duration {duration_s} s, "
+                          f"episode length {t_end:.3f} s")
+    frame_t = start + np.arange(int(math.floor((stop - start) * fps)) + 1) / fps
+    return start, stop, frame_t, np.clip(np.searchsorted(t, frame_t), 0, t.size - 1)
+
+
+def _writer(iio, path: Path, gif: bool, fps: float):
+    """An imageio frame writer: a looping GIF, or H.264 MP4 through ffmpeg."""
+    if gif:
+        return iio.get_writer(path, mode="I", duration=1000.0 / fps, loop=0)
+    return iio.get_writer(path, format="FFMPEG", mode="I", fps=fps, codec="libx264",
+                          pixelformat="yuv420p", quality=7, macro_block_size=16,
+                          ffmpeg_log_level="error")
+
+
 def render_episode(episode_dir: str | Path, out_file: str | Path, gif: bool = False,
                    fps: float | None = None, start_s: float = 0.0,
                    duration_s: float | None = None, width: int = 640, height: int = 480,
@@ -299,17 +322,10 @@ def render_episode(episode_dir: str | Path, out_file: str | Path, gif: bool = Fa
     fps = float(fps) if fps is not None else (15.0 if gif else 30.0)
     if not (math.isfinite(fps) and 1.0 <= fps <= 240.0):
         raise ConfigError(f"fps must be in [1, 240], got {fps}")
-    t_end = float(t[-1])
-    start = min(max(0.0, float(start_s)), t_end)
-    stop = t_end if duration_s is None else min(t_end, start + float(duration_s))
-    if stop <= start:
-        raise ConfigError(f"empty clip: start {start_s} s, duration {duration_s} s, "
-                          f"episode length {t_end:.3f} s")
+    start, stop, frame_t, idx = _clip(t, fps, start_s, duration_s)
     if gif:
         width, height, plot_width = width // 2, height // 2, plot_width // 2
     width, height, plot_width = _even16(width), _even16(height), _even16(plot_width)
-    frame_t = start + np.arange(int(math.floor((stop - start) * fps)) + 1) / fps
-    idx = np.clip(np.searchsorted(t, frame_t), 0, t.size - 1)
 
     plant = Plant(cfg.plant)
     model = plant.model
@@ -326,13 +342,7 @@ def render_episode(episode_dir: str | Path, out_file: str | Path, gif: bool = Fa
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.partial{out.suffix}")  # ffmpeg reads the suffix
     try:
-        if gif:
-            writer = iio.get_writer(tmp, mode="I", duration=1000.0 / fps, loop=0)
-        else:
-            writer = iio.get_writer(tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264",
-                                    pixelformat="yuv420p", quality=7, macro_block_size=16,
-                                    ffmpeg_log_level="error")
-        with writer:
+        with _writer(iio, tmp, gif, fps) as writer:
             for ti, k in zip(frame_t, idx, strict=True):
                 try:
                     q = solve_tip_ik(model, pos[k], rot_down, q, iters=100, tol_m=1e-5)

@@ -118,6 +118,24 @@ def _score(v: dict[str, Any], ref: dict[str, Any], goal_speed: float,
     return obj, ok
 
 
+def _run_stage2(variants: dict[str, Any], run, min_gain: float) -> dict[str, str]:
+    """Stage 2: every combination of the best admissible setting of each family that
+    helped (by more than ``min_gain``); returns that best setting per family."""
+    best: dict[str, str] = {}
+    for fam in FAMILIES:
+        cands = [(v["objective"], n) for n, v in variants.items()
+                 if n.startswith(fam) and v["admissible"] and v["objective"] < 1.0 - min_gain]
+        if cands:
+            best[fam] = min(cands)[1]
+    for k in range(2, len(best) + 1):
+        for combo in itertools.combinations(sorted(best), k):
+            plus: dict[str, Any] = {}
+            for fam in combo:
+                plus.update(variants[best[fam]]["optimizer_plus"])
+            run("+".join(best[f] for f in combo), "vaicam_plus", plus)
+    return best
+
+
 def tune_vaicam_plus(model_dir: str | Path = "results/paper/models/dma",
                      out_path: str | Path | None = "results/tune_plus/tune_plus.json", *,
                      base: VaicamConfig | None = None, test_dir: str | Path | None =
@@ -179,20 +197,7 @@ def tune_vaicam_plus(model_dir: str | Path = "results/paper/models/dma",
     run("vaicam", "vaicam", {})
     for name, plus in stage1.items():
         run(name, "vaicam_plus", plus)
-    # Stage 2: combine the best admissible setting of each family that helped.
-    best: dict[str, str] = {}
-    for fam in FAMILIES:
-        cands = [(v["objective"], n) for n, v in variants.items()
-                 if n.startswith(fam) and v["admissible"] and v["objective"] < 1.0 - min_gain]
-        if cands:
-            best[fam] = min(cands)[1]
-    out["stage1_best"] = best
-    for k in range(2, len(best) + 1):
-        for combo in itertools.combinations(sorted(best), k):
-            plus: dict[str, Any] = {}
-            for fam in combo:
-                plus.update(variants[best[fam]]["optimizer_plus"])
-            run("+".join(best[f] for f in combo), "vaicam_plus", plus)
+    out["stage1_best"] = _run_stage2(variants, run, min_gain)
     scored = [(v["objective"], n) for n, v in variants.items()
               if n != "vaicam" and v["admissible"]]
     chosen = min(scored)[1] if scored and min(scored)[0] < 1.0 - min_gain else None

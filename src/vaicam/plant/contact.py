@@ -9,7 +9,7 @@ for MuJoCo-style soft contacts). Under a compliant impedance controller this
 shows as a normal-force limit cycle: we measured 110-180 Hz chatter and repeated
 loss of contact at 0.1 m/s (RMSE 10-15 N at a 10 N reference) for condim 3 with
 elliptic and pyramidal cones and several solref/solimp/noslip/impratio settings,
-and the same on a point mass on three slide joints (SPEC.md section 2). A
+and the same on a point mass on three slide joints (docs/design.md section 5). A
 frictionless contact showed none of it. ``plant.contact_model = "native"`` keeps
 the native model available to reproduce the pitfall.
 

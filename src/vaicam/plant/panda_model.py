@@ -3,7 +3,7 @@
 Kinematics and identified link inertials are Franka's published values
 (``franka_description`` as repackaged in example-robot-data 6.0.0, ``panda.urdf``;
 MuJoCo Menagerie's ``panda_nohand.xml`` carries the same numbers; see
-``shared/panda_parameters.md``). Joint armature 0.1 kg m^2 and damping 1 Nm s/rad
+docs/design.md section 3). Joint armature 0.1 kg m^2 and damping 1 Nm s/rad
 follow Menagerie. Actuators are direct torque motors limited to 87 / 12 Nm.
 
 Only the tip sphere and the table collide (every other geom is visual), so the
@@ -123,7 +123,7 @@ def contact_attributes(cfg: PlantConfig) -> str:
     The default model is a *frictionless* normal contact (condim 1) whose
     tangential force is added explicitly (``vaicam.plant.contact``). See that
     module for why: MuJoCo's native frictional soft contact trades normal force
-    for friction while sliding (SPEC.md section 2), which shows up as 110-180 Hz
+    for friction while sliding (docs/design.md section 5), which shows up as 110-180 Hz
     normal-force chatter and contact loss under impedance control.
     """
     solref = f'solref="{cfg.contact_timeconst_s:.6g} {cfg.contact_dampratio:.6g}"'

@@ -1,7 +1,7 @@
 """Controller API for a real robot: replay of simulated runs, torques without MuJoCo, stops.
 
 (The closed-loop torque path is also checked bit for bit against run_episode by
-tests/test_eco_gym.py, whose env drives the plant through this API.)
+tests/test_ecosystem_gym_env.py, whose env drives the plant through this API.)
 """
 
 import importlib.util

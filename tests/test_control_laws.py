@@ -27,7 +27,7 @@ def test_free_space_step_matches_second_order_model():
     wd = w * math.sqrt(1 - zeta**2)
     t = np.arange(z.size) * 1e-3
     za = step * (1 - np.exp(-zeta * w * t) * (np.cos(wd * t) + zeta * w / wd * np.sin(wd * t)))
-    assert 0.1 < zeta < 0.3  # the paper's damping is under-damped (SPEC.md section 3)
+    assert 0.1 < zeta < 0.3  # the paper's damping is under-damped (docs/design.md section 7)
     assert np.sqrt(np.mean((z - za) ** 2)) < 0.06 * step
     assert z.max() == pytest.approx(za.max(), rel=0.08)
     assert abs(z[-200:].mean() - step) < 0.02 * step

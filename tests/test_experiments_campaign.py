@@ -1,0 +1,91 @@
+"""The fault campaign (vaicam.experiments.campaign): every case survives, the CLI, and
+determinism across runs and worker counts."""
+
+import json
+
+import pytest
+
+from vaicam import cli
+from vaicam.config import default_config, from_dict, override, to_dict
+from vaicam.control.supervisor import INVARIANTS
+from vaicam.experiments.campaign import run_campaign, run_case
+from vaicam.runner import run_tasks
+
+NO_VIOLATION = dict.fromkeys(INVARIANTS, 0)
+#: Training config of the campaign's models in these tests: tiny and quick.
+TINY = {"ensemble": {"hidden": [32, 32], "epochs": 2}}
+
+
+# --------------------------------------------------------------------- campaign
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory):
+    """A campaign subset that trains its own (tiny) SMA and DMA models into DIR/models."""
+    out = tmp_path_factory.mktemp("faults")
+    faults = ["none", "dropout:steps=20", "spike:value=200", "nan_model:steps=50",
+              "surface_drop"]
+    result = run_campaign(out, seeds=1, faults=faults, workers=2, progress=False,
+                          cfg=from_dict(TINY))
+    return out, result
+
+
+def test_campaign_writes_cases_and_every_case_survives(campaign):
+    out, result = campaign
+    data = json.loads((out / "faults.json").read_text())
+    assert (out / "models" / "sma" / "model.json").is_file()
+    assert (out / "models" / "dma" / "model.json").is_file()
+    cases = data["cases"]
+    assert len(cases) == 5 * 3
+    keys = {"fault", "controller", "seed", "survived", "invariant_violations", "fallback_steps",
+            "time_to_fallback_ms"}
+    assert all(keys <= set(c) for c in cases)
+    failed = [(c["fault"], c["controller"], c["status"], c["invariant_violations"])
+              for c in cases if not c["survived"]]
+    assert not failed
+    assert data["summary"]["survived"] == data["summary"]["total"] == 15
+    by = {(c["fault"], c["controller"]): c for c in cases}
+    assert by[("none", "vaicam")]["time_to_fallback_ms"] is None
+    assert by[("spike:value=200", "oracle")]["time_to_fallback_ms"] == 0.0
+    assert by[("nan_model:steps=50", "vaicam")]["fallback_steps"] >= 50
+    assert not by[("nan_model:steps=50", "dfc")]["applicable"]
+    md = (out / "faults.md").read_text()
+    assert "15/15 cases survived" in md and "| `surface_drop" in md
+
+
+def test_campaign_cli_reuses_models_and_reports(campaign, capsys, monkeypatch):
+    out, _ = campaign
+    dest = out / "cli"
+    rc = cli.main(["faults", "--out", str(dest), "--sma", str(out / "models" / "sma"),
+                   "--dma", str(out / "models" / "dma"), "--fault", "spike:value=-50",
+                   "--controllers", "dfc,vaicam", "--workers", "1", "--no-progress"])
+    assert rc == 0
+    assert "4/4 cases survived" in capsys.readouterr().out      # baseline + the fault, x2
+    cases = json.loads((dest / "faults.json").read_text())["cases"]
+    spike = "spike:start=1,steps=1,value=-50"        # specs are recorded in full
+    assert [c["fault"] for c in cases] == ["none", "none", spike, spike]
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["faults", "--out", str(dest), "--fault", "spike:value=0"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "non-zero" in err[0]
+    assert cli.main(["faults", "--out", str(dest), "--seeds", "0", "--no-progress"]) == 2
+
+
+def test_same_seed_is_bit_identical_across_runs_and_worker_counts(campaign):
+    out, _ = campaign
+    cfg_d = to_dict(override(default_config(), "episode", speed_mps=0.2, length_m=0.3))
+    models = {"dfc": "", "vaicam": str(out / "models" / "dma")}
+    tasks = []
+    for spec, ctrl in (("none", "dfc"), ("garbage_model:start=0.5,duration=0.2", "vaicam"),
+                       ("spike:start=0.5,value=200", "vaicam")):
+        c = dict(cfg_d, episode=dict(cfg_d["episode"], controller=ctrl, seed=3))
+        tasks.append((spec, ctrl, 3, c, models[ctrl]))
+    one = run_tasks(run_case, tasks, workers=1, progress=False)
+    again = run_tasks(run_case, tasks, workers=1, progress=False)
+    two = run_tasks(run_case, tasks, workers=2, progress=False)
+
+    def strip(cases):
+        return [{k: v for k, v in c.items() if k != "wall_time_s"} for c in cases]
+
+    assert strip(one) == strip(again) == strip(two)
+    assert len({c["columns_sha256"] for c in one}) == 3
