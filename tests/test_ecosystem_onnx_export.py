@@ -100,18 +100,33 @@ def test_onnx_predictor_matches_the_fast_predictor(trained):
 
 
 def test_robot_controller_from_onnx(trained):
+    """The ONNX controller chooses what the checkpoint's (numpy) controller chooses, on
+    recorded training states (in the model's distribution, so the model is trusted)."""
     from vaicam.control.robot import VaicamRobotController
+    from vaicam.data.episodes import load_dataset
 
     root, _ = trained
+    ds = load_dataset(root / "data")
+    c = ds.read(ds.episodes("train")[0])
+    rows = np.flatnonzero(c["phase"] >= 1)[:400]
     api = VaicamRobotController.from_onnx(root / "dma.onnx")
-    api.reset(0.116)
-    pos = np.array([0.45, 0.0, 0.114])
-    w = np.zeros(6)
-    for k in range(60):
-        w[2] = -(8.0 + 0.01 * (k % 3))
-        cmd = api.step(k * 1e-3, pos, np.array([0, 0.2, 0, 0, 0, 0.0]), w, 10.0, pos[:2])
+    ref = VaicamRobotController.from_model(root / "model")   # the same ensemble, numpy path
+    chosen = {}
+    for ctrl in (api, ref):
+        ctrl.reset(float(c["z_m"][rows[0]]))
+        out = chosen[id(ctrl)] = []
+        w = np.zeros(6)
+        for i, k in enumerate(rows):
+            pos = np.array([c["x_m"][k], c["y_m"][k], c["z_m"][k]])
+            tw = np.array([c["xdot_mps"][k], c["ydot_mps"][k], c["zdot_mps"][k], 0, 0, 0])
+            w[2] = -c["f_z_n"][k]
+            cmd = ctrl.step(i * 1e-3, pos, tw, w, float(c["f_ref_n"][k]), pos[:2])
+            out.append((cmd.residual_m, cmd.fallback, cmd.spread_n))
     assert api.in_contact and np.isfinite(cmd.z_cmd_m)
-    assert abs(cmd.residual_m) <= api.cfg.optimizer.rho_m
+    a, b = np.array(chosen[id(api)]), np.array(chosen[id(ref)])
+    np.testing.assert_array_equal(a[:, :2], b[:, :2])        # same residual, same trust
+    assert (b[:, 2] > 0).sum() > 200                          # the model was evaluated ...
+    np.testing.assert_allclose(a[:, 2], b[:, 2], atol=1e-3)  # ... and ONNX gave its spread
 
 
 def test_latency(trained):
