@@ -16,11 +16,17 @@ from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 from vaicam import cli  # noqa: E402
 from vaicam.data.episodes import read_episode  # noqa: E402
 from vaicam.ecosystem.mcap_trace import (  # noqa: E402
+    JOINT_NAMES,
+    TIP_FRAME,
+    TOPIC_JOINTS,
     TOPIC_POSE,
+    TOPIC_TF,
     TOPIC_WRENCH,
     TOPIC_WRENCH_REF,
     export_trace,
 )
+
+ALL_TOPICS = (TOPIC_WRENCH, TOPIC_WRENCH_REF, TOPIC_POSE, TOPIC_JOINTS, TOPIC_TF)
 
 
 @pytest.fixture(scope="module")
@@ -47,11 +53,12 @@ def test_trace_counts_and_values(episode, tmp_path):
     info = export_trace(episode, out)
     ep = read_episode(episode / "episode.parquet")
     n = ep["t_s"].size
-    assert info["messages"] == {TOPIC_WRENCH: n, TOPIC_WRENCH_REF: n, TOPIC_POSE: n}
+    assert info["messages"] == dict.fromkeys(ALL_TOPICS, n)
     msgs, schemas, summary, metadata = _read(out)
-    assert summary.statistics.message_count == 3 * n
+    assert summary.statistics.message_count == 5 * n
     assert {len(v) for v in msgs.values()} == {n}
-    assert set(schemas) == {"geometry_msgs/msg/WrenchStamped", "geometry_msgs/msg/PoseStamped"}
+    assert set(schemas) == {"geometry_msgs/msg/WrenchStamped", "geometry_msgs/msg/PoseStamped",
+                            "sensor_msgs/msg/JointState", "tf2_msgs/msg/TFMessage"}
     assert all(s.encoding == "ros2msg" for s in schemas.values())
     assert "MSG: geometry_msgs/Vector3" in schemas["geometry_msgs/msg/WrenchStamped"].data.decode()
     assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
@@ -73,11 +80,37 @@ def test_trace_counts_and_values(episode, tmp_path):
     assert metadata["vaicam.metrics"]["controller"] == "dfc"
 
 
+def _quat_rot(q):
+    x, y, z, w = q.x, q.y, q.z, q.w
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def test_joint_states_and_tf_chain_put_the_tip_where_it_was(episode, tmp_path):
+    """Foxglove needs /joint_states and /tf: composing the /tf chain world -> link0 ->
+    ... -> link7 -> tip gives the logged tip position at every sample."""
+    out = tmp_path / "arm.mcap"
+    export_trace(episode, out, rate_hz=50)
+    msgs, _, _, _ = _read(out)
+    poses = [m[2].pose.position for m in msgs[TOPIC_POSE]]
+    for (_, _, js), (_, _, tf), p in zip(msgs[TOPIC_JOINTS], msgs[TOPIC_TF], poses, strict=True):
+        assert tuple(js.name) == JOINT_NAMES and len(js.position) == 7
+        assert tf.transforms[0].header.frame_id == "world"
+        assert tf.transforms[-1].child_frame_id == TIP_FRAME
+        rot, pos = np.eye(3), np.zeros(3)
+        for tr in tf.transforms:      # parent -> child, in chain order
+            t = tr.transform.translation
+            pos = pos + rot @ np.array([t.x, t.y, t.z])
+            rot = rot @ _quat_rot(tr.transform.rotation)
+        np.testing.assert_allclose(pos, [p.x, p.y, p.z], atol=1e-4)
+
+
 def test_rate_and_cli(episode, tmp_path, capsys):
     out = tmp_path / "t100.mcap"
     assert cli.main(["export-trace", "--episode", str(episode), "--out", str(out),
                               "--rate", "100"]) == 0
-    assert "messages on 3 topics" in capsys.readouterr().out
+    assert "messages on 5 topics" in capsys.readouterr().out
     msgs, _, _, _ = _read(out)
     t = np.array([m[0] for m in msgs[TOPIC_WRENCH]]) * 1e-9
     np.testing.assert_allclose(np.diff(t), 0.01, atol=1.5e-3)

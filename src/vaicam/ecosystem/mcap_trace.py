@@ -10,7 +10,18 @@ topic                           type                             content
 ``/vaicam/wrench/measured``     ``geometry_msgs/msg/WrenchStamped``  measured normal force (F/T model)
 ``/vaicam/wrench/reference``    ``geometry_msgs/msg/WrenchStamped``  force reference
 ``/vaicam/tool/pose``           ``geometry_msgs/msg/PoseStamped``    tip-sphere centre + tool orientation
+``/joint_states``               ``sensor_msgs/msg/JointState``   ``panda_joint1`` .. ``panda_joint7`` [rad]
+``/tf``                         ``tf2_msgs/msg/TFMessage``       ``world`` -> ``panda_link0`` .. ``panda_link7``
+                                                                 -> ``vaicam_tool_tip`` (forward kinematics)
 ==============================  ===============================  =====================================
+
+The joint names and link frames are those of Franka's description (``panda.urdf``),
+so Foxglove's 3D panel shows the arm moving once that URDF is loaded (a file or the
+``franka_description`` package); ``/tf`` alone already draws the frames. The episode
+logs the tip, not the joints: the joint angles are reconstructed by inverse kinematics
+of the logged tip position (tool pointing down, warm-started from the previous sample,
+as the renderer does), so the elbow's null-space posture is the IK's, not necessarily
+the simulated one.
 
 Conventions: frame ``world`` (z up, REP 103); the wrench is the one the tool
 exerts on the table, so pressing with ``f_z_n`` newtons is ``force.z = -f_z_n``
@@ -39,7 +50,12 @@ from vaicam.extras import require
 TOPIC_WRENCH = "/vaicam/wrench/measured"
 TOPIC_WRENCH_REF = "/vaicam/wrench/reference"
 TOPIC_POSE = "/vaicam/tool/pose"
+TOPIC_JOINTS = "/joint_states"
+TOPIC_TF = "/tf"
 FRAME_ID = "world"
+JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, 8))
+LINK_FRAMES = tuple(f"panda_link{i}" for i in range(8))
+TIP_FRAME = "vaicam_tool_tip"
 
 _SEP = "=" * 80
 _HEADER = f"""{_SEP}
@@ -90,6 +106,98 @@ float64 w 1
 {_HEADER}"""
 
 
+JOINT_STATE_MSGDEF = f"""std_msgs/Header header
+string[] name
+float64[] position
+float64[] velocity
+float64[] effort
+{_HEADER}"""
+
+TF_MESSAGE_MSGDEF = f"""geometry_msgs/TransformStamped[] transforms
+{_SEP}
+MSG: geometry_msgs/TransformStamped
+std_msgs/Header header
+string child_frame_id
+Transform transform
+{_SEP}
+MSG: geometry_msgs/Transform
+Vector3 translation
+Quaternion rotation
+{_SEP}
+MSG: geometry_msgs/Vector3
+float64 x
+float64 y
+float64 z
+{_SEP}
+MSG: geometry_msgs/Quaternion
+float64 x 0
+float64 y 0
+float64 z 0
+float64 w 1
+{_HEADER}"""
+
+
+class _ArmPoses:
+    """Joint angles (IK of the logged tip) and the link frames (MuJoCo kinematics)."""
+
+    def __init__(self, cfg, first_tip: np.ndarray) -> None:
+        import mujoco
+
+        from vaicam.plant import panda_model as pm
+        from vaicam.plant.plant import Plant
+        from vaicam.rollout.episode import start_configuration
+
+        self._mj = mujoco
+        self.plant = Plant(cfg.plant)
+        self.model = self.plant.model
+        self.data = mujoco.MjData(self.model)
+        self.q, self.rot_down = start_configuration(self.plant, *first_tip)
+        self.bodies = [self.model.body(f"link{i}").id for i in range(8)]
+        self.tip = self.model.site(pm.TIP_SITE).id
+        self._quat = np.zeros(4)
+
+    def update(self, tip: np.ndarray) -> None:
+        from vaicam.errors import ConfigError
+        from vaicam.plant.ik import solve_tip_ik
+
+        try:
+            self.q = solve_tip_ik(self.model, tip, self.rot_down, self.q, iters=100, tol_m=1e-5)
+        except ConfigError:
+            pass  # keep the previous posture for an unreachable sample
+        self.data.qpos[:7] = self.q
+        self._mj.mj_kinematics(self.model, self.data)
+
+    def transforms(self, header: dict) -> list[dict]:
+        """world -> link0, link(i-1) -> link(i), link7 -> tool tip (ROS: parent frame)."""
+        out = []
+        d = self.data
+        parents = (FRAME_ID, *LINK_FRAMES[:-1])
+        for i, (parent, child) in enumerate(zip(parents, LINK_FRAMES, strict=True)):
+            out.append(self._relative(header, parent, child,
+                                      None if i == 0 else self.bodies[i - 1], self.bodies[i]))
+        tip_pos, tip_mat = d.site_xpos[self.tip], d.site_xmat[self.tip]
+        out.append(self._relative(header, LINK_FRAMES[-1], TIP_FRAME, self.bodies[-1], None,
+                                  tip_pos, tip_mat))
+        return out
+
+    def _relative(self, header, parent, child, parent_body, child_body, pos=None, mat=None):
+        d, mj, q = self.data, self._mj, self._quat
+        c_pos = d.xpos[child_body] if pos is None else pos
+        c_rot = (d.xmat[child_body] if mat is None else mat).reshape(3, 3)
+        if parent_body is None:
+            rel_pos, rel_rot = c_pos, c_rot
+        else:
+            p_rot = d.xmat[parent_body].reshape(3, 3)
+            rel_pos = p_rot.T @ (c_pos - d.xpos[parent_body])
+            rel_rot = p_rot.T @ c_rot
+        mj.mju_mat2Quat(q, np.ascontiguousarray(rel_rot).ravel())
+        return {"header": {**header, "frame_id": parent}, "child_frame_id": child,
+                "transform": {"translation": {"x": float(rel_pos[0]), "y": float(rel_pos[1]),
+                                              "z": float(rel_pos[2])},
+                              "rotation": {"x": float(q[1]), "y": float(q[2]),
+                                           "z": float(q[3]), "w": float(q[0])}}}
+
+
 def _tool_quaternion(cfg) -> tuple[float, float, float, float]:
     """(x, y, z, w) of the tool orientation the controller holds (tip pointing down)."""
     import mujoco
@@ -137,13 +245,16 @@ def export_trace(episode_dir: str | Path, out_file: str | Path, rate_hz: float |
     out = Path(out_file)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.partial")
-    counts = {TOPIC_WRENCH: 0, TOPIC_WRENCH_REF: 0, TOPIC_POSE: 0}
+    counts = {TOPIC_WRENCH: 0, TOPIC_WRENCH_REF: 0, TOPIC_POSE: 0, TOPIC_JOINTS: 0, TOPIC_TF: 0}
+    arm = _ArmPoses(cfg, np.array([cols["x_m"][0], cols["y_m"][0], cols["z_m"][0]]))
     zero = {"x": 0.0, "y": 0.0, "z": 0.0}
     try:
         with open(tmp, "wb") as fh:
             w = Writer(fh)
             s_wrench = w.register_msgdef("geometry_msgs/msg/WrenchStamped", WRENCH_STAMPED_MSGDEF)
             s_pose = w.register_msgdef("geometry_msgs/msg/PoseStamped", POSE_STAMPED_MSGDEF)
+            s_joints = w.register_msgdef("sensor_msgs/msg/JointState", JOINT_STATE_MSGDEF)
+            s_tf = w.register_msgdef("tf2_msgs/msg/TFMessage", TF_MESSAGE_MSGDEF)
             raw = getattr(w, "_writer", None)  # the underlying mcap.writer.Writer
             if raw is not None and hasattr(raw, "add_metadata"):
                 raw.add_metadata("vaicam.config", {"json": json.dumps(to_dict(cfg))})
@@ -163,6 +274,13 @@ def export_trace(episode_dir: str | Path, out_file: str | Path, rate_hz: float |
                     "pose": {"position": {"x": float(x[k]), "y": float(y[k]), "z": float(z[k])},
                              "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}},
                     log_time=ns, publish_time=ns, sequence=seq)
+                arm.update(np.array([x[k], y[k], z[k]]))
+                w.write_message(TOPIC_JOINTS, s_joints, {
+                    "header": header, "name": list(JOINT_NAMES),
+                    "position": [float(v) for v in arm.q], "velocity": [], "effort": []},
+                    log_time=ns, publish_time=ns, sequence=seq)
+                w.write_message(TOPIC_TF, s_tf, {"transforms": arm.transforms(header)},
+                                log_time=ns, publish_time=ns, sequence=seq)
             counts = {topic: int(keep.size) for topic in counts}
             w.finish()
         os.replace(tmp, out)
