@@ -30,9 +30,8 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Protocol, runtime_checkable
 
-from tqdm import tqdm
-
 from vaicam.errors import MissingExtraError, VaicamError
+from vaicam.progress import Progress
 
 #: Environment variables that cap the thread pools of BLAS, OpenMP and friends.
 THREAD_LIMIT_ENV = {
@@ -96,10 +95,8 @@ def _thread_limited_environ() -> Iterator[None]:
                 os.environ[key] = value
 
 
-def _progress_bar(total: int, desc: str, progress: bool) -> tqdm:
-    enabled = progress and sys.stderr.isatty()
-    return tqdm(total=total, desc=desc or None, unit="task", file=sys.stderr,
-                disable=not enabled, dynamic_ncols=True)
+def _progress_bar(total: int, desc: str, progress: bool | str) -> Progress:
+    return Progress(total, desc or "tasks", "task", mode=progress)
 
 
 def _resolve_workers(workers: int | None) -> int:
@@ -154,7 +151,7 @@ class LocalExecutor:
             return self._map_pool(fn, tasks, bar)
 
     @staticmethod
-    def _map_inline(fn: Callable[[Any], Any], tasks: list[Any], bar: tqdm) -> list[Any]:
+    def _map_inline(fn: Callable[[Any], Any], tasks: list[Any], bar: Progress) -> list[Any]:
         results = []
         for index, task in enumerate(tasks):
             try:
@@ -164,7 +161,7 @@ class LocalExecutor:
             bar.update(1)
         return results
 
-    def _map_pool(self, fn: Callable[[Any], Any], tasks: list[Any], bar: tqdm) -> list[Any]:
+    def _map_pool(self, fn: Callable[[Any], Any], tasks: list[Any], bar: Progress) -> list[Any]:
         import multiprocessing
 
         pool = ProcessPoolExecutor(max_workers=min(self.workers, len(tasks)),

@@ -63,7 +63,8 @@ def ensure_models(root: Path, layouts, data_profile: str, cfg: VaicamConfig, see
                     progress=progress, executor=executor)
         out[name] = root / "models" / name
         if not model_is_complete(out[name], data):
-            todo.append((str(data), name, str(out[name]), to_dict(train_cfg), seed))
+            todo.append((str(data), name, str(out[name]), to_dict(train_cfg), seed,
+                         "lines" if progress else "off"))
     if todo:
         # One torch thread per model, trained side by side (see vaicam.ma.pipeline).
         run_tasks(train_task, todo, workers=min(len(todo), workers or 2), desc="train",

@@ -78,7 +78,8 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
     todo = [p for p in ("sma", "dma") if not model_is_complete(models[p], data[p])]
     # Both models train side by side, one torch thread each (see ma.pipeline).
     timer.run("train_models", not todo, lambda: run_tasks(
-        train_task, [(str(data[p]), p, str(models[p]), to_dict(cfg), seed) for p in todo],
+        train_task, [(str(data[p]), p, str(models[p]), to_dict(cfg), seed,
+                     "lines" if progress else "off") for p in todo],
         workers=min(len(todo), workers or 2), desc="train", progress=progress))
     ma_json, ctrl_json = out / "ma" / "ma.json", out / "control" / "control.json"
     key = _inputs_key(models, data["test"], cfg)

@@ -33,7 +33,7 @@ def load_transitions(data_dir: str | Path, layout_name: str, split: str, stride:
 
 
 def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
-                cfg: VaicamConfig | None = None, seed: int = 0, progress: bool = True,
+                cfg: VaicamConfig | None = None, seed: int = 0, progress: bool | str = True,
                 threads: int | None = 1) -> dict[str, Any]:
     """Train an ensemble on ``data_dir`` and write ``model.safetensors`` + ``model.json``.
 
@@ -65,10 +65,13 @@ def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
 
 
 def train_task(task: tuple) -> dict[str, Any]:
-    """Worker entry point: one model (used to train SMA and DMA side by side)."""
+    """Worker entry point: one model (used to train SMA and DMA side by side).
+
+    ``task = (data_dir, layout, out_dir, config dict, seed[, progress mode])``."""
     from vaicam.config import from_dict
 
-    data_dir, layout_name, out_dir, cfg_d, seed = task
+    data_dir, layout_name, out_dir, cfg_d, seed, *rest = task
+    progress = rest[0] if rest else "off"   # worker processes share stderr: lines, no bars
     history = train_model(data_dir, layout_name, out_dir, cfg=from_dict(cfg_d), seed=seed,
-                          progress=False, threads=1)
+                          progress=progress, threads=1)
     return {k: history[k] for k in ("n_train", "best_val_loss", "wall_time_s")}

@@ -22,7 +22,6 @@ seed and thread count, and the global torch RNG is left untouched.
 
 from __future__ import annotations
 
-import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -30,13 +29,13 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from vaicam.config import EnsembleConfig, to_dict
 from vaicam.errors import DatasetError, VaicamError
 from vaicam.io import atomic_path
 from vaicam.ma.ensemble import BatchedEnsemble, EnsembleModel
 from vaicam.ma.layouts import StateLayout
+from vaicam.progress import Progress
 
 #: Rows per reduction when evaluating the validation set (the float64 loss sums are
 #: taken over chunks of this size; keep it fixed so that losses stay bit-identical).
@@ -91,7 +90,7 @@ def _member_mse(module: BatchedEnsemble, x_n: torch.Tensor,
 
 def train_ensemble(X_train: np.ndarray, Y_train: np.ndarray, X_val: np.ndarray,
                    Y_val: np.ndarray, layout: StateLayout, cfg: EnsembleConfig, seed: int,
-                   progress: bool = True, threads: int | None = None,
+                   progress: bool | str = True, threads: int | None = None,
                    precision: str = "float32") -> tuple[EnsembleModel, dict[str, Any]]:
     """Train the MA ensemble on transitions from :func:`~vaicam.ma.transitions.build_transitions`.
 
@@ -102,7 +101,8 @@ def train_ensemble(X_train: np.ndarray, Y_train: np.ndarray, X_val: np.ndarray,
         cfg: members, hidden, lr, epochs, batch_size, force_noise_std_n, lr_factor,
             lr_patience (``stride``/``max_train_transitions`` apply when building X).
         seed: seeds initial weights, shuffling and noise.
-        progress: show a tqdm bar over epochs (only if stdout is a terminal).
+        progress: per-epoch progress (:class:`vaicam.progress.Progress` mode: a bar on a
+            terminal, a line every 10 s otherwise; ``"lines"``, ``False`` = off).
         threads: torch intra-op threads for the duration of the call (None: leave as
             is). Pass 1 when other CPU-heavy processes share the machine: measured
             here, 2 threads give ~75k transitions/s on an idle 2-core machine but
@@ -140,7 +140,7 @@ def train_ensemble(X_train: np.ndarray, Y_train: np.ndarray, X_val: np.ndarray,
 
 def _train(Xt: torch.Tensor, Yt: torch.Tensor, Xv: torch.Tensor, Yv: torch.Tensor,
            layout: StateLayout, cfg: EnsembleConfig, seed: int, gen: torch.Generator,
-           progress: bool, threads: int | None,
+           progress: bool | str, threads: int | None,
            precision: str) -> tuple[EnsembleModel, dict[str, Any]]:
     t0 = time.perf_counter()
     n_state, M = layout.n_state, cfg.members
@@ -159,10 +159,8 @@ def _train(Xt: torch.Tensor, Yt: torch.Tensor, Xv: torch.Tensor, Yv: torch.Tenso
     n, bs = Xt.shape[0], min(cfg.batch_size, Xt.shape[0])
     hist: dict[str, Any] = {"train_loss": [], "val_loss": [], "val_loss_fused": [], "lr": []}
     best_val, best_epoch, best_state = float("inf"), -1, None
-    show = progress and sys.stdout.isatty()
-    bar = tqdm(range(cfg.epochs), desc=f"train {layout.name}", unit="epoch", disable=not show,
-               dynamic_ncols=True)
-    for epoch in bar:
+    bar = Progress(cfg.epochs, f"train {layout.name}", "epoch", mode=progress)
+    for epoch in range(cfg.epochs):
         module.train()
         lr = opt.param_groups[0]["lr"]
         # One independent permutation per member: argsort of iid uniforms, [M, N].
@@ -193,7 +191,7 @@ def _train(Xt: torch.Tensor, Yt: torch.Tensor, Xv: torch.Tensor, Yv: torch.Tenso
         if val_loss < best_val:
             best_val, best_epoch = val_loss, epoch
             best_state = {k: v.detach().clone() for k, v in module.state_dict().items()}
-        bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", lr=f"{lr:.1e}")
+        bar.update(1, note=f"train {train_loss:.4g}, val {val_loss:.4g}, lr {lr:.1e}")
     bar.close()
     if best_state is None:
         raise VaicamError(f"training of the {layout.name} ensemble diverged: the validation "

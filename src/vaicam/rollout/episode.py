@@ -62,6 +62,7 @@ from vaicam.errors import VaicamError
 from vaicam.plant import panda_model as pm
 from vaicam.plant.ik import solve_tip_ik
 from vaicam.plant.plant import Plant
+from vaicam.progress import Progress
 from vaicam.references import LineReference, SineForce, SineReference, StaticWaypoint
 from vaicam.rollout.faults import make_injector
 from vaicam.rollout.log import EpisodeLog, true_tangential_speed
@@ -293,14 +294,8 @@ def exploration_signal(cfg: VaicamConfig, n: int) -> np.ndarray:
     return out
 
 
-def _progress_bar(enabled: bool, total_s: float):
+def _progress_bar(enabled: bool | str, total_s: float) -> Progress | None:
+    """Simulated seconds of the episode (a bar on a terminal, lines otherwise)."""
     if not enabled:
         return None
-    import sys
-
-    from tqdm import tqdm
-
-    if not sys.stderr.isatty():
-        return None
-    return tqdm(total=round(total_s, 1), unit="sim s", desc="episode", leave=False,
-                bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} sim s [{elapsed}<{remaining}]")
+    return Progress(round(total_s, 1), "episode", "sim s", mode=enabled)
