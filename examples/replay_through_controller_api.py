@@ -26,8 +26,9 @@ from pathlib import Path
 import numpy as np
 
 from vaicam.config import load_config_file
-from vaicam.data.episodes import read_episode
 from vaicam.control.robot import VaicamRobotController
+from vaicam.data.episodes import read_episode
+from vaicam.errors import VaicamError
 
 
 def replay(run_dir: str | Path, model_dir: str | Path | None = None) -> dict:
@@ -70,7 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", type=Path, help="model folder (oracle / vaicam runs)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     args = p.parse_args(argv)
-    res = replay(args.run, args.model)
+    try:
+        res = replay(args.run, args.model)
+    except VaicamError as exc:  # a wrong or missing folder: one line, exit status 2
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     summary = {k: v for k, v in res.items() if not isinstance(v, np.ndarray)}
     if args.json:
         print(json.dumps(summary))

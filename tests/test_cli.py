@@ -82,3 +82,32 @@ def test_help_lists_commands():
                           text=True)
     for cmd in ("simulate", "collect", "train", "experiment", "reproduce"):
         assert cmd in proc.stdout
+
+
+def test_train_refuses_a_dataset_of_another_protocol(tmp_path, capsys):
+    from vaicam.rollout.collect import collect
+
+    collect("sma", "quick", tmp_path / "sma", workers=1, progress=False)
+    rc = main(["train", "--data", str(tmp_path / "sma"), "--state", "dma", "--out",
+                   str(tmp_path / "m"), "--epochs", "1", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "protocol 'sma'" in err and "--any-protocol" in err
+    assert not (tmp_path / "m").exists()
+
+
+def test_force_reference_below_the_contact_threshold_is_refused(tmp_path, capsys):
+    rc = main(["simulate", "--force-mean", "2", "--force-amp", "6", "--out",
+                   str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "contact threshold" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "run").exists()
+
+
+def test_help_ranges_are_the_validated_ones(capsys):
+    with pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "line length [m]; (0, 1.2]" in out
+    assert main(["simulate", "--length", "1.3", "--out", "x"]) == 2
+    assert "must be <= 1.2" in capsys.readouterr().err

@@ -46,7 +46,8 @@ def tiny_models(tmp_path_factory):
     cfg = override(default_config(), "ensemble", epochs=1, max_train_transitions=2000)
     layouts = sorted({c.layout for c in CONTROLLERS.values() if c.layout})
     for layout in layouts:
-        train_model(root / "data", layout, root / layout, cfg=cfg, progress=False)
+        train_model(root / "data", layout, root / layout, cfg=cfg, progress=False,
+                    check_protocol=False)   # sma on moving data: a smoke test only
     return {layout: root / layout for layout in layouts}
 
 

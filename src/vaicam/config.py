@@ -248,7 +248,8 @@ class EpisodeConfig:
     controller: str = _f("dfc", choices=CONTROLLER_NAMES,
                          doc="a controller of vaicam.registry (the table of every controller)")
     speed_mps: float = _f(0.1, lo=0.0, hi=1.0, doc="0 = static waypoint")
-    length_m: float = _f(1.2, lo=0.0, hi=1.3, lo_open=True)
+    length_m: float = _f(1.2, lo=0.0, hi=1.2, lo_open=True,
+                         doc="line length; the Panda reaches |y| <= 0.6 m at x = 0.45 m")
     accel_mps2: float = _f(1.0, lo=0.01, hi=13.0, doc="ramp acceleration of the line")
     line_x_m: float = _f(0.45, lo=0.2, hi=0.8)
     line_y_center_m: float = _f(0.0, lo=-0.6, hi=0.6)
@@ -284,6 +285,17 @@ class VaicamConfig:
 def default_config() -> VaicamConfig:
     """The paper's parameters."""
     return VaicamConfig()
+
+
+def field_range(section: type, name: str) -> str:
+    """The valid range of a config field as text, e.g. ``"(0, 1.2]"`` -- the same bounds
+    :func:`from_dict` enforces (for ``--help`` texts; one source for both)."""
+    meta = next(f for f in dataclasses.fields(section) if f.name == name).metadata
+    lo, hi = meta.get("lo"), meta.get("hi")
+    left = "-inf" if lo is None else f"{lo:g}"
+    right = "inf" if hi is None else f"{hi:g}"
+    return f"{'(' if meta.get('lo_open') or lo is None else '['}{left}, {right}" \
+           f"{']' if hi is not None else ')'}"
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -392,6 +404,12 @@ def validate(cfg: VaicamConfig) -> None:
     if cfg.plant.contact_timeconst_s < 2 * cfg.plant.timestep_s:
         raise ConfigError("plant.contact_timeconst_s must be at least 2 * plant.timestep_s")
     e = cfg.episode
+    f_min = e.force_mean_n - e.force_amp_n
+    if f_min <= cfg.dfc.contact_threshold_n:
+        raise ConfigError(
+            f"episode: the force reference falls to {f_min:g} N (force_mean_n - force_amp_n), "
+            f"at or below the contact threshold {cfg.dfc.contact_threshold_n:g} N: the tip "
+            "would lift off; raise --force-mean or lower --force-amp")
     if abs(e.line_y_center_m) + e.length_m / 2 > 0.6 + 1e-9 and e.speed_mps > 0:
         raise ConfigError(
             f"episode: the line reaches |y| = {abs(e.line_y_center_m) + e.length_m / 2:.3f} m; "

@@ -16,6 +16,7 @@ dataset, unwritable output) is reported as one line on stderr with exit status 2
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -51,6 +52,23 @@ def _single_threaded_blas():
     return threadpool_limits(limits=1, user_api="blas")
 
 
+def _check_mujoco_gl() -> None:
+    """With ``MUJOCO_GL`` set, MuJoCo loads that OpenGL backend at import: a missing
+    library (OSMesa, EGL) is then a traceback from deep inside PyOpenGL. Import it here
+    (before any command) and turn such a failure into one line."""
+    backend = os.environ.get("MUJOCO_GL")
+    if not backend or "mujoco" in sys.modules:
+        return
+    try:
+        import mujoco  # noqa: F401
+    except Exception as exc:  # noqa: BLE001 - any backend failure is one line
+        text = str(exc).strip().splitlines()
+        raise VaicamError(f"MuJoCo cannot start with MUJOCO_GL={backend} "
+                          f"({type(exc).__name__}: {text[0] if text else 'no message'}); "
+                          "install the backend's library (egl: libegl1, osmesa: libosmesa6) "
+                          "or unset MUJOCO_GL") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -58,6 +76,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        _check_mujoco_gl()
         with _single_threaded_blas():
             return int(args.func(args) or 0)
     except VaicamError as exc:

@@ -19,16 +19,27 @@ class Parser(argparse.ArgumentParser):
 
 
 def add_episode_flags(p: argparse.ArgumentParser) -> None:
+    from vaicam.config import EpisodeConfig, field_range
+
+    def rng(name: str) -> str:
+        return f"; {field_range(EpisodeConfig, name)}"
+
     g = p.add_argument_group("episode (defaults: the built-in config or --config)")
     g.add_argument("--controller", choices=NAMES, help=help_text())
     g.add_argument("--model", type=Path, help="model folder from 'vaicam train' (learned "
                                               "controllers)")
-    g.add_argument("--speed", type=float, help="tangential speed [m/s]; 0 = static waypoint")
-    g.add_argument("--length", type=float, help="line length [m] (<= 1.2 at x = 0.45 m)")
-    g.add_argument("--force-mean", type=float, help="force reference mean m [N]")
-    g.add_argument("--force-amp", type=float, help="force reference amplitude a [N]")
-    g.add_argument("--force-freq", type=float, help="force reference frequency f [Hz]")
-    g.add_argument("--force-phase", type=float, help="force reference phase [rad]")
+    g.add_argument("--speed", type=float, help="tangential speed [m/s]; 0 = static waypoint"
+                   + rng("speed_mps"))
+    g.add_argument("--length", type=float, help="line length [m]" + rng("length_m")
+                   + " (the Panda reaches |y| <= 0.6 m at x = 0.45 m)")
+    g.add_argument("--force-mean", type=float, help="force reference mean m [N]"
+                   + rng("force_mean_n"))
+    g.add_argument("--force-amp", type=float, help="force reference amplitude a [N]"
+                   + rng("force_amp_n") + "; m - a must stay above the contact threshold")
+    g.add_argument("--force-freq", type=float, help="force reference frequency f [Hz]"
+                   + rng("force_freq_hz"))
+    g.add_argument("--force-phase", type=float, help="force reference phase [rad]"
+                   + rng("force_phase_rad"))
     g.add_argument("--seed", type=int, help="seed of the sensor noise")
     p.add_argument("--config", type=Path, help="JSON file shaped like config.json (partial ok)")
 

@@ -63,7 +63,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         cfg = override(cfg, "ensemble", epochs=args.epochs)
     h = train_model(args.data, args.state, args.out, cfg=cfg, seed=args.seed_model,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, check_protocol=not args.any_protocol)
     print(f"trained {args.state} ensemble on {h['n_train']} transitions: best val loss "
           f"{h['best_val_loss']:.4g} at epoch {h['best_epoch'] + 1}, {h['wall_time_s']:.1f} s "
           f"-> {args.out}")
@@ -98,5 +98,8 @@ def register(sub) -> None:
     t.add_argument("--epochs", type=int, help="override ensemble.epochs")
     t.add_argument("--seed", dest="seed_model", type=int, default=0)
     t.add_argument("--config", type=Path, help="JSON config (ensemble section)")
+    t.add_argument("--any-protocol", action="store_true",
+                   help="train even if the dataset's protocol is not the layout's own "
+                        "(e.g. a DMA model on static SMA data)")
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(func=cmd_train)

@@ -29,6 +29,9 @@ class StateLayout:
     name: str
     state_columns: tuple[str, ...]
     action_column: str = "z_cmd_m"
+    #: Data protocols a model of this layout is meant to be trained on (``vaicam train``
+    #: refuses others unless told to): SMA on static data, DMA on moving data.
+    training_protocols: tuple[str, ...] = ()
 
     @property
     def n_state(self) -> int:
@@ -40,9 +43,11 @@ class StateLayout:
         return self.state_columns.index("f_z_n")
 
 
-SMA = StateLayout("sma", ("z_m", "zdot_mps", "f_z_n"))
-DMA = StateLayout("dma", ("z_m", "zdot_mps", "v_tan_mps", "f_z_n"))
-DMAP = StateLayout("dmap", ("z_m", "zdot_mps", "v_tan_mps", "y_m", "f_z_n"))
+SMA = StateLayout("sma", ("z_m", "zdot_mps", "f_z_n"), training_protocols=("sma",))
+DMA = StateLayout("dma", ("z_m", "zdot_mps", "v_tan_mps", "f_z_n"),
+                  training_protocols=("dma", "dma_surf"))
+DMAP = StateLayout("dmap", ("z_m", "zdot_mps", "v_tan_mps", "y_m", "f_z_n"),
+                   training_protocols=("dma_surf", "dma"))
 LAYOUTS: dict[str, StateLayout] = {"sma": SMA, "dma": DMA, "dmap": DMAP}
 
 def get_layout(name: str) -> StateLayout:

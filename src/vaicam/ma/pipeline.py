@@ -7,7 +7,7 @@ from typing import Any
 
 from vaicam.config import VaicamConfig, default_config
 from vaicam.data.episodes import dataset_fingerprint, load_dataset
-from vaicam.errors import DatasetError
+from vaicam.errors import ConfigError, DatasetError
 from vaicam.io import ensure_writable_dir
 from vaicam.ma.layouts import get_layout
 
@@ -32,15 +32,29 @@ def load_transitions(data_dir: str | Path, layout_name: str, split: str, stride:
                              max_transitions=max_transitions, seed=seed)
 
 
+def check_protocol_fits(data_dir: str | Path, layout_name: str) -> None:
+    """A one-line ConfigError when the dataset's protocol is not one the layout trains on
+    (e.g. a DMA model on static SMA data: it would never see the tangential speed)."""
+    layout = get_layout(layout_name)
+    protocol = load_dataset(data_dir).manifest.get("protocol")
+    if layout.training_protocols and protocol not in layout.training_protocols:
+        raise ConfigError(
+            f"dataset {data_dir} was collected with protocol {protocol!r}; a {layout_name!r} "
+            f"model trains on {' or '.join(map(repr, layout.training_protocols))} data "
+            f"(vaicam collect --protocol {layout.training_protocols[0]}); pass "
+            "--any-protocol to train on it anyway")
+
+
 def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
                 cfg: VaicamConfig | None = None, seed: int = 0, progress: bool | str = True,
-                threads: int | None = 1) -> dict[str, Any]:
+                threads: int | None = 1, check_protocol: bool = True) -> dict[str, Any]:
     """Train an ensemble on ``data_dir`` and write ``model.safetensors`` + ``model.json``.
 
     ``threads = 1`` by default: two torch threads are only ~1.4x faster on an idle
     2-core machine and up to 8x slower when other jobs share the cores; the study
     trains its two models side by side in two processes instead.
-    Returns the training history.
+    ``check_protocol``: refuse a dataset whose protocol the layout does not train on
+    (:func:`check_protocol_fits`). Returns the training history.
     """
     from vaicam.ma.checkpoint import save_checkpoint
     from vaicam.ma.train import plot_loss_curve, train_ensemble
@@ -48,6 +62,8 @@ def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
     cfg = cfg or default_config()
     ec = cfg.ensemble
     layout = get_layout(layout_name)
+    if check_protocol:
+        check_protocol_fits(data_dir, layout_name)
     out = ensure_writable_dir(out_dir)
     X, Y = load_transitions(data_dir, layout_name, "train", ec.stride, ec.max_train_transitions,
                             seed)
