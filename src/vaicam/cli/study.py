@@ -164,10 +164,24 @@ def cmd_dfc_gain(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_digests(args: argparse.Namespace) -> int:
+    from vaicam.experiments.digests import run_digests
+
+    now, changed = run_digests(args.models, args.out, args.compare)
+    print(f"{len(now)} episodes digested" + (f" -> {args.out}" if args.out else ""))
+    if changed is None:
+        return 0
+    if changed:
+        print(f"{len(changed)} differ from {args.compare}: {', '.join(changed)}")
+        return 1
+    print(f"every column and metric identical to {args.compare}")
+    return 0
+
+
 def register(sub) -> None:
     """Add the study commands to the ``vaicam`` subparsers."""
     for add in (_add_experiment, _add_reproduce, _add_bench, _add_faults, _add_tune_hybrid,
-                _add_tune_plus, _add_dfc_gain):
+                _add_tune_plus, _add_dfc_gain, _add_digests):
         add(sub)
 
 
@@ -268,3 +282,14 @@ def _add_dfc_gain(sub) -> None:
     g.add_argument("--model", type=Path, help="DMA model folder (omit: DFC only)")
     g.add_argument("--out", type=Path, help="write the result as JSON")
     g.set_defaults(func=cmd_dfc_gain)
+
+
+def _add_digests(sub) -> None:
+    d = sub.add_parser("digests", help="column digests of every controller on a nominal and a "
+                                       "faulted short episode (is a change bit-identical?)")
+    d.add_argument("--models", type=Path, required=True,
+                   help="folder of the small models (trained there the first time; keep it)")
+    d.add_argument("--out", type=Path, help="write the digests as JSON")
+    d.add_argument("--compare", type=Path, help="digests JSON of an earlier run: exit 1 if any "
+                                                "episode differs")
+    d.set_defaults(func=cmd_digests)
