@@ -58,3 +58,16 @@ def test_config_file_errors(tmp_path):
         load_config_file(bad)
     with pytest.raises(ConfigError, match="not found"):
         load_config_file(tmp_path / "missing.json")
+
+
+def test_override_takes_a_section_or_a_tree():
+    from vaicam.config import default_config, override
+
+    cfg = default_config()
+    a = override(cfg, "episode", speed_mps=0.2)
+    b = override(cfg, {"episode": {"speed_mps": 0.2}})
+    assert a == b and a.episode.speed_mps == 0.2
+    with pytest.raises(ConfigError, match="unknown key"):
+        override(cfg, {"episode": {"speed": 0.2}})
+    with pytest.raises(ConfigError, match="section name or a tree"):
+        override(cfg, 3)

@@ -382,10 +382,23 @@ def from_dict(data: dict[str, Any], base: VaicamConfig | None = None) -> VaicamC
     return cfg
 
 
-def override(cfg: Any, section: str | None = None, **changes: Any) -> Any:
-    """Validated ``dataclasses.replace``: ``override(cfg, "episode", speed_mps=0.2)``."""
+def override(cfg: Any, section: str | dict[str, Any] | None = None, **changes: Any) -> Any:
+    """Validated ``dataclasses.replace`` of a config.
+
+    ``override(cfg, "episode", speed_mps=0.2)`` changes one section;
+    ``override(cfg, {"episode": {"speed_mps": 0.2}, "dfc": {"ki_mpns": 0.016}})`` takes a
+    partial tree shaped like ``config.json``.
+    """
+    if isinstance(section, dict):
+        if changes:
+            raise ConfigError("override(cfg, tree) takes the changes in the tree, not as "
+                              "keywords")
+        return from_dict(section, cfg)
     if section is None:
         return from_dict(changes, cfg)
+    if not isinstance(section, str):
+        raise ConfigError(f"override: expected a section name or a tree (dict), got "
+                          f"{type(section).__name__}")
     return from_dict({section: changes}, cfg)
 
 
