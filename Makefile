@@ -1,39 +1,49 @@
-# vaicam — every target sets up .venv/ first when needed.
+# vaicam -- every target sets up .venv/ first when needed.
+#   make reproduce / demo / bench: the core install (torch CPU + vaicam, ~1.4 GB)
+#   make test / lint:               everything (adapters, Pinocchio, Ray, test tools, ~2.8 GB)
 PY      := .venv/bin/python
 VAICAM  := .venv/bin/vaicam
 PROFILE ?= paper
 OUT     ?= results/$(PROFILE)
-STAMP   := .venv/.installed
+CORE    := .venv/.installed-core
+FULL    := .venv/.installed-all
 
-.PHONY: setup test lint reproduce demo bench clean
+.PHONY: setup setup-core test lint reproduce demo bench clean
 
-$(STAMP): pyproject.toml
-	python3 -m venv .venv
+$(CORE): pyproject.toml
+	test -x $(PY) || python3 -m venv .venv
 	$(PY) -m pip install -q --upgrade pip
 	# torch first, pinned: an unpinned torch pulls a multi-GB CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,pin,eco,ray]'
-	touch $(STAMP)
+	$(PY) -m pip install -q -e .
+	touch $(CORE)
 
-setup: $(STAMP)
+$(FULL): $(CORE)
+	$(PY) -m pip install -q -e '.[all]'
+	touch $(FULL)
 
-test: $(STAMP)
-	$(PY) -m ruff check src tests
+setup-core: $(CORE)
+
+setup: $(FULL)
+
+test: $(FULL)
+	$(PY) -m ruff check src tests examples
 	$(PY) -m pytest -q
 
-lint: $(STAMP)
-	$(PY) -m ruff check src tests
+lint: $(FULL)
+	$(PY) -m ruff check src tests examples
 
 # The main job: the whole study (datasets, models, Experiments I and II, report).
-reproduce: $(STAMP)
+reproduce: $(CORE)
 	$(VAICAM) reproduce --profile $(PROFILE) --out $(OUT)
 
-# One DFC episode with a plot.
-demo: $(STAMP)
+# One DFC episode with a plot: runs/demo/{episode.parquet,episode.png,metrics.json,config.json}.
+demo: $(CORE)
 	$(VAICAM) simulate --controller dfc --speed 0.1 --length 1.2 --force-mean 12 \
 	    --force-amp 4 --force-freq 0.2 --seed 0 --out runs/demo --plot
 
-bench: $(STAMP)
+# Timing of the control step and the study's hot spots: results/bench.json.
+bench: $(CORE)
 	$(VAICAM) bench --out results/bench.json
 
 clean:
