@@ -121,7 +121,8 @@ def test_safety_layer_measurement_invariants():
 
 def test_force_limit_ends_the_episode_safely():
     cfg = override(default_config(), "episode", speed_mps=0.0, force_mean_n=30.0, force_amp_n=0.0)
-    cfg = override(cfg, "safety", force_limit_n=20.0)
+    # without the force ceiling (vaicam.control.governor), the stop is the last line
+    cfg = override(cfg, "safety", force_limit_n=20.0, governor=False)
     res = run_episode(cfg, position_ref=StaticWaypoint(0.45, 0.0, 1.0))
     assert res.metrics["status"] == "force_limit_stop"
     c = res.columns

@@ -120,7 +120,9 @@ def _contact_controller(opt):
     cfg = from_dict({"dfc": {"ki_mpns": 0.0, "kp_mpn": 0.0}})
     ctrl = ForceTrackingController(cfg, opt, DMA)
     ctrl.reset(0.0)
-    for i in range(100):           # approach: confirm contact
+    for i in range(100):           # approach: the free-space tare (safety.supervisor.tare_s)
+        ctrl.step(0.001, 0.0, 0.1, 1e-3 * (i % 7), 10.0)
+    for i in range(100):           # then contact is confirmed
         ctrl.step(0.0, 0.0, 0.1, 5.0 + 1e-3 * i, 10.0)
         if ctrl.in_contact_mode:
             break

@@ -118,14 +118,24 @@ print("ok")
     assert res.stdout.strip() == "ok"
 
 
+#: Cycles of the free-space tare at the start of every approach (safety.supervisor.tare_s).
+TARE = 100
+
+
+def _approach(api, pos, sign=1.0):
+    """Feed ``TARE`` free-space cycles (the tare) then 40 cycles of ~5 N (contact)."""
+    w = np.zeros(6)
+    for k in range(TARE + 40):  # then > contact_confirm_s above the threshold: contact mode
+        # noisy-looking, so the supervisor never sees stale
+        w[2] = -sign * ((5.0 if k >= TARE else 0.0) + 0.01 * (k % 3))
+        api.step(k * 1e-3, pos, np.zeros(6), w, 5.0, pos[:2])
+
+
 def _contact_controller(cfg=None, **kw):
     api = VaicamRobotController(cfg, **kw)
     api.reset(0.116)
     pos = np.array([0.45, 0.0, 0.114])
-    w = np.zeros(6)
-    for k in range(40):  # > contact_confirm_s above the threshold: contact mode
-        w[2] = -(5.0 + 0.01 * (k % 3))  # noisy-looking, so the supervisor never sees stale
-        api.step(k * 1e-3, pos, np.zeros(6), w, 5.0, pos[:2])
+    _approach(api, pos)
     assert api.in_contact
     return api, pos
 
@@ -136,7 +146,7 @@ def test_force_limit_latches_a_retreat():
     w = np.zeros(6)
     for k in range(60):  # ramp the reading past the force limit, within the jump bound
         w[2] = -(5.0 + 1.5 * k)
-        cmd = api.step((40 + k) * 1e-3, pos, np.zeros(6), w, 5.0, pos[:2])
+        cmd = api.step((TARE + 40 + k) * 1e-3, pos, np.zeros(6), w, 5.0, pos[:2])
         if cmd.stopped:
             break
     assert cmd.stopped == "force_limit"
@@ -153,23 +163,21 @@ def test_wrench_sign_and_external_residual():
     a, pos = _contact_controller()
     b = VaicamRobotController(wrench_sign=-1)
     b.reset(0.116)
-    w = np.zeros(6)
-    for k in range(40):
-        w[2] = 5.0 + 0.01 * (k % 3)  # the external wrench on the robot: +z
-        b.step(k * 1e-3, pos, np.zeros(6), w, 5.0, pos[:2])
+    _approach(b, pos, sign=-1.0)  # the external wrench on the robot: +z
+    t = (TARE + 40) * 1e-3
     wa = np.array([0, 0, -6.0, 0, 0, 0])
-    ca = a.step(0.04, pos, np.zeros(6), wa, 8.0, pos[:2]).z_cmd_m
-    cb = b.step(0.04, pos, np.zeros(6), -wa, 8.0, pos[:2]).z_cmd_m
+    ca = a.step(t, pos, np.zeros(6), wa, 8.0, pos[:2]).z_cmd_m
+    cb = b.step(t, pos, np.zeros(6), -wa, 8.0, pos[:2]).z_cmd_m
     assert ca == cb
     ext = ExternalResidual()
     c, pos = _contact_controller(optimizer=ext)
     x_f = c.preview_x_f(6.0, 8.0)
     ext.value = 0.002
-    cmd = c.step(0.04, pos, np.zeros(6), wa, 8.0, pos[:2])
+    cmd = c.step(t, pos, np.zeros(6), wa, 8.0, pos[:2])
     assert cmd.x_f_m == x_f  # the preview is exactly the DFC output of the step
     assert cmd.residual_m == 0.002 and cmd.z_cmd_m == x_f + 0.002
     ext.value = 1.0  # beyond rho: the controller falls back to the DFC setpoint
-    cmd = c.step(0.041, pos, np.zeros(6), wa, 8.0, pos[:2])
+    cmd = c.step(t + 0.001, pos, np.zeros(6), wa, 8.0, pos[:2])
     assert cmd.fallback and cmd.residual_m == 0.0
 
 

@@ -233,11 +233,18 @@ def test_thresholds_above_the_measured_in_distribution_values_change_nothing():
     assert far["invariant_violations"] == dict.fromkeys(INVARIANTS, 0)
 
 
+def _tare(ctrl, n=100, bias=0.0):
+    """The approach's first ``tare_s``: free-space readings (noise-like, + ``bias``)."""
+    for i in range(n):
+        ctrl.step(0.12, 0.0, 0.0, bias + 1e-3 * (i % 7), 10.0)
+
+
 def test_controller_holds_its_command_while_the_supervisor_rejects_readings():
     cfg = default_config()
     ctrl = ForceTrackingController(cfg)
     ctrl.reset(0.12)
-    for i in range(30):                 # approach, then contact (readings carry noise)
+    _tare(ctrl)
+    for i in range(30):                 # then contact (readings carry noise)
         ctrl.step(0.115, 0.0, 0.0, 5.0 + 1e-3 * i, 10.0)
     assert ctrl.in_contact_mode
     z = ctrl.step(0.115, 0.0, 0.0, 9.0, 10.0)
@@ -254,6 +261,7 @@ def test_surface_gone_makes_the_controller_re_approach():
     cfg = default_config()
     ctrl = ForceTrackingController(cfg)
     ctrl.reset(0.12)
+    _tare(ctrl)
     for i in range(30):
         ctrl.step(0.115, 0.0, 0.0, 12.0 + 1e-3 * i, 12.0)
     assert ctrl.in_contact_mode
@@ -264,3 +272,50 @@ def test_surface_gone_makes_the_controller_re_approach():
     assert not ctrl.in_contact_mode and ctrl.recovering and z == pytest.approx(0.1144)
     assert ctrl.supervisor.faults_detected == {"contact_lost": 1}
     assert ctrl.step(0.1143, 0.0, 0.0, 0.0, 12.0) < z   # descends at the approach speed
+
+
+# ------------------------------------------------------------------ speed envelope
+
+def _env_stats(layout_cols, speed_max):
+    """Statistics with an envelope wide in every input (only the speed can be beyond)."""
+    cols = (*layout_cols, "z_cmd_m")
+    n = len(cols)
+    return InputStats(cols, (0.0,) * n, (1.0,) * n, lo=(-1e3,) * n, hi=(1e3,) * n,
+                      speed_max_mps=speed_max, force_step_max_n=10.0, val_spread_q999_n=0.2,
+                      val_error_q999_n=0.5)
+
+
+def test_speed_envelope_from_the_training_speed_and_for_a_static_data_model():
+    cfg = SupervisorConfig(speed_margin=0.1, speed_confirm_s=0.01, static_model_speed_mps=0.6)
+    dma = Supervisor(cfg, DT, RHO, _env_stats(DMA.state_columns, 0.5))
+    assert dma.speed_max_mps == pytest.approx(0.55)
+    assert all(_model(dma, v=0.54) for _ in range(50))
+    ok = [_model(dma, v=0.56) for _ in range(12)]
+    assert ok == [True] * 9 + [False] * 3                    # within speed_confirm_s = 10 ms
+    assert dma.faults_detected == {"model_speed": 1}
+    # SMA: static data (0.01 m/s); 'in range' = the DMA protocol's peak speed + margin
+    sma = Supervisor(cfg, DT, RHO, _env_stats(("z_m", "zdot_mps", "f_z_n"), 0.01))
+    assert sma.speed_max_mps == pytest.approx(0.66)
+    assert all(_model(sma, v=0.5) for _ in range(50))      # ORACLE at the test speeds
+    assert not all(_model(sma, v=0.7) for _ in range(20))
+
+
+def test_beyond_the_speed_envelope_the_residual_is_zero_within_20_ms():
+    cfg = from_dict({"episode": {"controller": "vaicam", "speed_mps": 0.2, "length_m": 0.6,
+                                 "force_mean_n": 12.0, "force_amp_n": 3.0,
+                                 "force_freq_hz": 0.5}})
+    z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
+    model = SpringForcePredictor(DMA, k_npm=1700.0, z_surface_m=z_surface, spread_n=0.05)
+    model.input_stats = _env_stats(DMA.state_columns, 0.5)
+    opt = ResidualOptimizer(cfg.optimizer, model)
+    inside = run_episode(cfg, optimizer=opt, layout=DMA).metrics
+    assert inside["speed_beyond_steps"] == 0 and inside["fallback_steps"] == 0
+    assert inside["speed_envelope_mps"] == pytest.approx(0.55)
+    res = run_episode(cfg, optimizer=opt, layout=DMA, faults=["ood_speed:speed=1.0"])
+    m, c = res.metrics, res.columns
+    assert m["faults_detected"].get("model_speed") == 1
+    assert m["speed_reaction_ms"] is not None and m["speed_reaction_ms"] <= 20.0
+    beyond = np.flatnonzero(c["v_tan_mps"] > 0.55)
+    late = beyond[beyond > beyond[0] + 20]
+    assert (c["residual_m"][late] == 0.0).all() and c["fallback"][late].all()
+    assert m["invariant_violations"] == dict.fromkeys(INVARIANTS, 0)

@@ -119,7 +119,8 @@ def test_regularize_and_options():
 
 
 def test_safety_stop_terminates():
-    cfg = override(BASE, "safety", force_limit_n=11.5)
+    # the stop is the last line behind the force ceiling (vaicam.control.governor)
+    cfg = override(BASE, "safety", force_limit_n=11.5, governor=False)
     env = ForceTrackingEnv(cfg)
     _, _, infos, term, trunc = _rollout(env, 0.0, dict(OPTS, force_mean_n=11.0))
     assert term and not trunc

@@ -62,6 +62,8 @@ def test_controller_fills_y_only_for_a_layout_with_it(name):
     ctrl = ForceTrackingController(cfg, opt, get_layout(name))
     ctrl.reset(0.12)
     f = 5.0
+    for k in range(100):  # the approach's free-space tare (safety.supervisor.tare_s)
+        ctrl.step(0.12, 0.0, 0.0, 1e-3 * (k % 7), 10.0)
     for k in range(50):   # approach until contact is confirmed, then contact steps
         f = 5.0 + 0.01 * k   # (a constant reading would look like a frozen sensor)
         ctrl.step(0.114, 0.0, 0.3, f, 10.0, y_m=0.25)

@@ -41,6 +41,8 @@ def test_grammar_defaults_and_round_trip():
     assert parse_fault("surface_drop").n_steps(0.001) is None          # to the end
     assert parse_fault("nan_force:value=-inf").params["value"] == -math.inf
     assert parse_fault("ood_speed:speed=0.9").params == {"speed": 0.9}
+    assert str(parse_fault("stiffness:scale=2")) == "stiffness:scale=2"
+    assert parse_fault("bias").params == {"value": -5.0}
     for text in CAMPAIGN[1:]:
         spec = parse_fault(text)
         assert str(parse_fault(str(spec))) == str(spec), text   # (NaN != NaN in ==)
@@ -67,6 +69,9 @@ def test_grammar_defaults_and_round_trip():
     ("surface_drop:drop=0.5", "drop"),
     ("delay:lag=0", "lag"),
     ("spike:value=1,value=2", "twice"),
+    ("stiffness:scale=0", "scale"),
+    ("stiffness:start=1", "unknown key 'start'"),
+    ("bias:value=nan", "finite"),
 ])
 def test_malformed_specs_are_one_line_errors(text, fragment):
     with pytest.raises(FaultSpecError) as exc:
@@ -252,3 +257,42 @@ def test_a_faulted_episode_rerun_is_bit_identical_and_the_seed_matters():
     assert not np.array_equal(other.columns["f_z_n"], a.columns["f_z_n"])
 
 
+
+
+def test_stiffness_changes_the_table_and_bias_offsets_the_reading_from_the_start():
+    base = _run(None)
+    soft = _run(["stiffness:scale=0.5"])
+    assert soft.config.plant.contact_timeconst_s == pytest.approx(
+        base.config.plant.contact_timeconst_s * math.sqrt(2))
+    seg = base.columns["phase"] == LINE
+    # half the stiffness: the tip sinks about twice as deep into the table at the same force
+    depth = [float((0.115 - r.columns["z_m"][seg]).mean()) for r in (base, soft)]
+    assert depth[1] == pytest.approx(2 * depth[0], rel=0.2)
+    b = _run(["bias:value=-5"])
+    c = b.columns
+    # the reading is offset from the first period on; the approach tares it away
+    assert b.metrics["tares_n"][0] == pytest.approx(-5.0, abs=0.05)
+    assert b.metrics["faults_detected"] == {"tare_applied": 1} and c["fault_active"][0]
+    assert abs(b.metrics["rmse_true_n"] - base.metrics["rmse_true_n"]) < 0.02
+    untared = _run(["bias:value=-5"], from_dict({"safety": {"supervisor": {"tare_s": 0.0}}},
+                                                 _cfg()))
+    # without the tare the force loop presses 5 N harder than it thinks
+    u = untared.columns
+    useg = u["phase"] == LINE
+    err = (u["f_z_true_n"][useg] - u["f_ref_n"][useg]).mean()
+    err0 = (base.columns["f_z_true_n"][seg] - base.columns["f_ref_n"][seg]).mean()
+    assert err - err0 == pytest.approx(5.0, abs=0.5)
+
+
+def test_a_sensor_reading_high_is_found_when_the_tip_lifts_and_is_re_tared():
+    cfg = _cfg(length_m=0.6)
+    m = _run(["drift:start=0.5,duration=inf,rate=10"], cfg).metrics
+    # reads high -> the force loop backs off until the tip leaves the table while the sensor
+    # still reads force: a bias, re-tared in free space; the tip then lands gently
+    assert m["faults_detected"].get("force_bias", 0) >= 1
+    assert len(m["tares_n"]) >= 2 and m["f_bias_n"] > 5.0
+    assert m["invariant_violations"] == NO_VIOLATION and m["max_f_z_n"] < 40.0
+    assert m["rmse_true_n"] > m["rmse_n"]       # what the robot felt is worse than it saw
+    off = _run(["bias:value=30"], cfg).metrics  # a bias beyond tare_max_n: broken sensor
+    assert off["status"] == "sensor_fault_stop" and off["faults_detected"]["tare_out_of_range"]
+    assert off["invariant_violations"] == NO_VIOLATION

@@ -93,37 +93,107 @@ class DFCConfig:
 
 @dataclass(frozen=True)
 class SupervisorConfig:
-    """Safety supervisor: sensor sanity and model trust (``vaicam.control.supervisor``).
+    """Safety supervisor: sensor sanity, sensor tare, model trust, chatter
+    (``vaicam.control.supervisor``).
 
-    The defaults were chosen from values measured on nominal episodes; the
-    measurements are listed in the module docstring of ``vaicam.control.supervisor``.
+    Where each value comes from is in its ``doc`` and, with the measurements, in the
+    module docstring of ``vaicam.control.supervisor``. The model thresholds are
+    factors applied to the model's own training envelope (``model.json``,
+    ``vaicam.ma.envelope``); nothing here was calibrated on test lines.
     """
 
     enabled: bool = _f(True, doc="false: only non-finite readings are rejected (legacy)")
     force_jump_max_n: float = _f(20.0, lo=0.0, hi=1000.0, lo_open=True,
-                                 doc="largest physically possible change of the normal-force "
-                                     "reading per control step (also bounds a model's "
-                                     "one-step prediction)")
+                                 doc="[N per period] largest physically possible change of the "
+                                     "normal-force reading: above the largest one-step change "
+                                     "of the reading in the training datasets (15.2 N, an "
+                                     "exploration step on static SMA data, paper profile); "
+                                     "without a model envelope it also bounds a model's "
+                                     "one-step prediction")
     stale_steps: int = _f(10, lo=2, hi=100_000,
-                          doc="this many identical consecutive force readings = frozen sensor")
+                          doc="this many identical consecutive force readings = frozen sensor "
+                              "(a sensor with noise never repeats a float)")
     sensor_timeout_s: float = _f(0.2, lo=0.0, hi=10.0, lo_open=True,
-                                 doc="a sensor fault lasting longer stops the episode (retract)")
+                                 doc="[s] a sensor fault lasting longer stops the episode "
+                                     "(retract); 2x the longest dropout the campaign injects")
+    range_margin: float = _f(0.25, lo=0.0, hi=100.0,
+                             doc="each model input's range (min-max over its training and "
+                                 "validation data, model.json envelope) is widened by this "
+                                 "fraction of its span on both sides; beyond it for "
+                                 "ood_confirm_s = out of distribution (model_ood)")
+    speed_margin: float = _f(0.1, lo=0.0, hi=10.0,
+                             doc="speed envelope = (1 + this) x the largest tangential speed "
+                                 "of the model's training data; beyond it for speed_confirm_s "
+                                 "the residual goes to 0 (model_speed). 10 %: a commanded "
+                                 "line overshoots its speed by a few percent")
+    static_model_speed_mps: float = _f(0.6, lo=0.0, hi=10.0,
+                                       doc="[m/s] 'in range' speed of a model that does not "
+                                           "take the speed as input (SMA, trained on static "
+                                           "data; the paper runs ORACLE at 0.01-0.5 m/s by "
+                                           "design): the peak speed of the DMA training "
+                                           "protocol, so ORACLE and VAICAM share one envelope")
+    speed_confirm_s: float = _f(0.01, lo=0.0, hi=0.02,
+                                doc="[s] the speed must be beyond its envelope this long "
+                                    "(<= 20 ms: the residual is 0 within 20 ms)")
+    spread_factor: float = _f(5.0, lo=0.0, hi=1e6, lo_open=True,
+                              doc="residual falls back to 0 when the members' spread exceeds "
+                                  "this x the 99.9 % quantile of the spread on the model's "
+                                  "validation split (model.json envelope)")
+    implausible_factor: float = _f(2.0, lo=0.0, hi=1e6, lo_open=True,
+                                   doc="a predicted one-step change |f_hat - f_z| above this x "
+                                       "the largest one-step force change of the training "
+                                       "targets is implausible (model_implausible)")
     spread_max_n: float = _f(1.5, lo=0.0, hi=1000.0, lo_open=True,
-                             doc="ensemble spread above which the residual falls back to 0")
+                             doc="[N] legacy: spread limit for a checkpoint without an "
+                                 "envelope (older vaicam)")
     zscore_max: float = _f(6.0, lo=0.0, hi=1e6, lo_open=True,
-                           doc="largest |z-score| of a model input (training statistics) "
-                               "above which the residual falls back to 0")
+                           doc="legacy: largest |z-score| of a model input for a checkpoint "
+                               "without an envelope (older vaicam)")
     zscore_max_v: float = _f(3.5, lo=0.0, hi=1e6, lo_open=True,
-                             doc="the same for the tangential speed (its training "
-                                 "distribution is bounded: 0.6 m/s is z ~ 2.3)")
+                             doc="legacy: the same for the tangential speed")
     ood_confirm_s: float = _f(0.01, lo=0.0, hi=10.0,
-                              doc="a z-score must exceed its limit this long to count")
+                              doc="[s] an input must be beyond its range this long to count "
+                                  "(a bounce of a few ms does not)")
     contact_drop_m: float = _f(0.0005, lo=0.0, hi=0.1,
-                               doc="tip this far below its last in-contact height without "
-                                   "force = the surface is gone: re-approach (0 = off)")
+                               doc="[m] tip this far below its last in-contact height without "
+                                   "force = the surface is gone; this far above the height "
+                                   "where it touched without force for ood_confirm_s = it "
+                                   "lifted off: re-approach in both cases (0 = off); with "
+                                   "force there, the reading is a sensor bias (re-tare)")
     trust_hold_s: float = _f(0.1, lo=0.0, hi=10.0,
-                             doc="the model is trusted again only after this long without "
-                                 "a trust violation (hysteresis)")
+                             doc="[s] the model is trusted again only after this long without "
+                                 "a trust violation (hysteresis; a third of the DFC's 0.29 s "
+                                 "time constant)")
+    chatter_response: str = _f("detect", choices=("fallback", "detect", "off"),
+                               doc="on a detected limit cycle of the residual: 'detect' = "
+                                   "report only (default: the paper's method unchanged; the "
+                                   "paper's ORACLE chatters on the default table at >= 0.35 "
+                                   "m/s), 'fallback' = residual 0 for chatter_hold_s (the "
+                                   "fault campaign's setting), 'off'")
+    chatter_force_rms_n: float = _f(1.0, lo=0.0, hi=1000.0, lo_open=True,
+                                    doc="[N] chatter when the force's content near the "
+                                        "Nyquist rate (EWMA RMS of its second difference / "
+                                        "sqrt 6) exceeds this: 20x the F/T noise; an "
+                                        "alternating +-0.6 N per period, ~0.75 mm of setpoint "
+                                        "at the one-step slope; references have no content "
+                                        "above 2 Hz (< 1e-3 N here)")
+    chatter_flips_per_s: float = _f(100.0, lo=0.0, hi=1000.0,
+                                    doc="[1/s] ... and the residual's increment changes sign "
+                                        "more often than this (EWMA): the residual itself "
+                                        "oscillates (no reference needs > 4 reversals/s)")
+    chatter_window_s: float = _f(0.02, lo=0.001, hi=10.0,
+                                 doc="[s] time constant of the two chatter EWMAs")
+    chatter_hold_s: float = _f(0.5, lo=0.0, hi=100.0,
+                               doc="[s] after a chatter detection the residual stays 0 this long "
+                                   "(hysteresis: the cycle must not restart at once)")
+    tare_s: float = _f(0.1, lo=0.0, hi=10.0,
+                       doc="[s] the F/T bias is the mean reading over the first tare_s of "
+                           "each approach (free space, as on real robots); 0 = no tare")
+    tare_min_n: float = _f(0.05, lo=0.0, hi=100.0,
+                           doc="[N] a tare smaller than this (the F/T noise of one reading; "
+                               "10x the noise of the mean) is not applied")
+    tare_max_n: float = _f(20.0, lo=0.0, hi=1000.0, lo_open=True,
+                           doc="[N] a larger bias is a broken sensor: sensor_fault stop")
 
 
 @dataclass(frozen=True)
@@ -136,6 +206,15 @@ class SafetyConfig:
                                          doc="1 Nm per 1 ms step = 1000 Nm/s")
     force_limit_n: float = _f(60.0, lo=0.0, hi=500.0, lo_open=True)
     retract_m: float = _f(0.02, lo=0.0, hi=0.2, doc="retreat along the normal on a force stop")
+    governor: bool = _f(True, doc="force ceiling: near force_limit_n the z setpoint may not move "
+                                  "further into the surface (vaicam.control.governor); the "
+                                  "force-limit stop stays as the last line")
+    governor_slope_npm: float = _f(1600.0, lo=1.0, hi=1e7,
+                                   doc="[N/m] one-step slope of the normal force over the z "
+                                       "setpoint in contact, measured (docs/design.md section "
+                                       "17: 9.6 N over +-3 mm); the ceiling's margin below "
+                                       "force_limit_n is this x 2 rho (the largest one-period "
+                                       "setpoint change of the residual: 9.6 N)")
     workspace_min_m: tuple[float, ...] = _f((0.1, -0.8, -0.2))
     workspace_max_m: tuple[float, ...] = _f((0.9, 0.8, 1.0))
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)

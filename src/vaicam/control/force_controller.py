@@ -19,7 +19,23 @@ the DFC or the model; a sensor fault outlasting its timeout sets
 replaced by 0 (plain DFC, ``fallback``) whenever the optimizer reports a
 non-finite model output or the supervisor does not trust the model (input out
 of the training distribution, members disagreeing, an implausible prediction),
-until the model has been trustworthy again for a hold time.
+until the model has been trustworthy again for a hold time, and whenever the
+residual loop chatters (:mod:`vaicam.control.chatter`).
+
+Force ceiling (:class:`~vaicam.control.governor.ForceGovernor`): near the force
+limit the setpoint may not move further into the surface; the DFC output and the
+residual are held to a floor derived from the measured one-step slope.
+
+Sensor tare and bias (as on real robots): the controller zeroes the F/T bias in
+free space over the first ``tare_s`` of each task's approach (the mean reading, applied
+when it is at least ``tare_min_n``; beyond ``tare_max_n`` the sensor is broken:
+``tare_out_of_range``, stop). Contact is confirmed only after the tare. Every
+reading is used minus the bias (``f_bias_n``). In contact, a reading of force
+while the tip has lifted ``contact_drop_m`` above the height where it touched
+(for ``ood_confirm_s``) can only be a bias: ``force_bias`` is flagged and the
+sensor re-tared on the spot (the tip is in free space). A bias that makes the
+sensor read *low* is not observable this way (the tip cannot go into the table);
+the next tare shows it (``tare_change_n``).
 """
 
 from __future__ import annotations
@@ -30,6 +46,7 @@ import numpy as np
 
 from vaicam.config import VaicamConfig
 from vaicam.control.dfc import DirectForceController
+from vaicam.control.governor import ForceGovernor
 from vaicam.control.supervisor import InputStats, Supervisor, input_stats_of
 from vaicam.ma.layouts import StateLayout
 
@@ -73,6 +90,13 @@ class ForceTrackingController:
         # 0 (or a disabled supervisor) = no contact-loss recovery
         self._drop_m = drop if drop > 0 and sup_cfg.enabled else math.inf
         self._lost_n = 0.5 * cfg.dfc.contact_threshold_n
+        self.governor = ForceGovernor(cfg)
+        self._tare_steps = max(0, round(sup_cfg.tare_s / self.dt))
+        self._tare_min = sup_cfg.tare_min_n
+        self._tare_max = sup_cfg.tare_max_n
+        self._bias_confirm = max(1, round(sup_cfg.ood_confirm_s / self.dt))
+        self._lift_m = drop if drop > 0 else math.inf
+        self.f_bias_n = 0.0           # F/T bias subtracted from every reading [N] (the tare)
         # VAICAM+ residual bleed (vaicam.control.optimizer_plus): only an optimizer that
         # carries bleed settings enables it; ORACLE / VAICAM (ResidualOptimizer) do not.
         self._bleed_gain = float(getattr(optimizer, "bleed_rate_hz", 0.0)) * self.dt
@@ -97,6 +121,13 @@ class ForceTrackingController:
         self.fallback_steps = 0
         self._k_contact = 0
         self.bled_m = 0.0             # VAICAM+: total setpoint shift by the bleed (this contact)
+        self.tares: list[float] = []  # bias of each tare [N] (the sensor's, kept across tasks)
+        self.tare_change_n = 0.0      # bias change found by the last tare [N]
+        self._start_tare()
+        self._bias_run = 0
+        self._lift_run = 0
+        self._z_touch = math.nan      # tip height at contact confirmation
+        self.governor.reset()
         self.supervisor.reset()
         if self.optimizer is not None:
             self.optimizer.reset()
@@ -129,6 +160,7 @@ class ForceTrackingController:
         ``y_m``: the tip's position along the path, used only by a model whose
         layout has a ``y_m`` column (DMA-P)."""
         sup = self.supervisor
+        f_z_n -= self.f_bias_n                     # the tare (NaN stays NaN)
         if not sup.check_measurement(z_m, zdot_mps, v_tan_mps, f_z_n):
             self.hold = True
             self.hold_steps += 1
@@ -137,10 +169,9 @@ class ForceTrackingController:
         self.hold = False
         if self.mode == APPROACH:
             return self._approach(z_m, f_z_n)
-        if f_z_n >= self.cfg.dfc.contact_threshold_n:
-            self._z_contact = z_m
-        elif f_z_n < self._lost_n and z_m < self._z_contact - self._drop_m:
-            return self._contact_lost(z_m)
+        f_z_n = self._surface_check(z_m, f_z_n)
+        if self.mode == APPROACH:                  # the surface is gone or left: re-approach
+            return self.z_cmd
         x_f = self.dfc.step(f_ref_n, f_z_n)
         r = 0.0
         self.fallback = False
@@ -177,10 +208,98 @@ class ForceTrackingController:
         elif self.exploration is not None:
             r = self.exploration[min(self._k_contact, self.exploration.size - 1)]
         self._k_contact += 1
+        if self.governor.enabled:
+            x_g, r_g = self.governor.apply(self.dfc, self.z_cmd, f_z_n, x_f, r)
+            if r_g != r and self.optimizer is not None:
+                self.optimizer.set_previous(r_g, x_g + r_g)   # what was applied
+            x_f, r = x_g, r_g
+        sup.observe(f_z_n, r)
         self.x_f = x_f
         self.residual = r
         self.z_cmd = x_f + r
         return self.z_cmd
+
+    def _surface_check(self, z_m: float, f_z_n: float) -> float:
+        """Where the tip is against the surface it touched (force control only).
+
+        * force, tip near the touch height: in contact (the usual case);
+        * force, tip ``contact_drop_m`` above the touch height for ``ood_confirm_s``: the
+          reading is a sensor bias (:meth:`_bias_found`; returns the re-tared reading);
+        * no force, tip ``contact_drop_m`` below where it last touched: the surface is
+          gone (``contact_lost``), re-approach;
+        * no force, tip ``contact_drop_m`` above the touch height for ``ood_confirm_s``:
+          the tip has left the surface (``lift_off``): re-approach from where it is, so
+          that it lands at the approach speed instead of falling onto the table with the
+          DFC wound up in the air (measured: 74-116 N impacts). Nominal tuning lines
+          lift the tip by at most 0.013 mm.
+        """
+        if f_z_n >= self.cfg.dfc.contact_threshold_n:
+            self._lift_run = 0
+            if z_m <= self._z_touch + self._lift_m:
+                self._bias_run = 0
+                self._z_contact = z_m
+            elif self._bias_found(f_z_n):
+                return 0.0                         # re-tared: this reading is the bias
+            return f_z_n
+        self._bias_run = 0
+        if f_z_n < self._lost_n:
+            if z_m < self._z_contact - self._drop_m:
+                self._contact_lost(z_m)
+                return f_z_n
+            if z_m > self._z_touch + self._lift_m:
+                self._lift_run += 1
+                if self._lift_run >= self._bias_confirm:
+                    self._contact_lost(z_m, "lift_off")
+                return f_z_n
+        self._lift_run = 0
+        return f_z_n
+
+    # ------------------------------------------------------------ sensor tare
+    def _start_tare(self) -> None:
+        """Begin the tare window of a task's approach. A re-approach after a loss of
+        contact does not tare: the tip is not at rest then, and the tool's inertial
+        force would enter the bias."""
+        self._tare_left = self._tare_steps
+        self._tare_sum = 0.0
+        self._tare_applied = 0.0
+
+    def _tare_sample(self, f_z_n: float) -> bool:
+        """One free-space reading of the approach (already minus the current bias);
+        returns True while the tare window is still open."""
+        self._tare_applied = 0.0
+        self._tare_sum += f_z_n
+        self._tare_left -= 1
+        if self._tare_left > 0:
+            return True
+        self._apply_tare(self._tare_sum / self._tare_steps)
+        return False
+
+    def _apply_tare(self, b: float) -> None:
+        """Add ``b`` [N] to the bias (when it matters) and record the tare."""
+        sup = self.supervisor
+        self._tare_applied = 0.0
+        if abs(self.f_bias_n + b) > self._tare_max:
+            sup.flag("tare_out_of_range")
+            sup.stop_reason = sup.stop_reason or "sensor_fault"
+            return
+        self.tares.append(self.f_bias_n + b)
+        self.tare_change_n = b
+        if abs(b) >= self._tare_min:
+            self.f_bias_n += b
+            self._tare_applied = b
+            sup.shift_reading(-b)
+            sup.flag("tare_applied")
+
+    def _bias_found(self, f_z_n: float) -> bool:
+        """In contact mode the sensor reads force with the tip lifted off the touch height:
+        after ``ood_confirm_s`` it is a bias (``force_bias``): re-tare now (free space)."""
+        self._bias_run += 1
+        if self._bias_run < self._bias_confirm:
+            return False
+        self._bias_run = 0
+        self.supervisor.flag("force_bias")
+        self._apply_tare(f_z_n)
+        return True
 
     def _bleed(self, x_f: float, r: float) -> tuple[float, float]:
         """VAICAM+: move ``b = gain * r`` of the trusted residual into the DFC setpoint.
@@ -198,8 +317,9 @@ class ForceTrackingController:
         self.optimizer.shift_previous(-b)
         return x_f + b, r - b
 
-    def _contact_lost(self, z_m: float) -> float:
-        """The surface went away (no force, tip below where it touched): re-approach.
+    def _contact_lost(self, z_m: float, kind: str = "contact_lost") -> float:
+        """The surface went away (no force, tip below where it touched) or the tip left
+        it (``kind = "lift_off"``: no force, tip above where it touched): re-approach.
 
         Without this the DFC integrator keeps lowering the setpoint into the void and
         the tip hits the surface it finds hard (measured: 195 N after a 5 mm drop).
@@ -209,7 +329,11 @@ class ForceTrackingController:
         self.mode = APPROACH
         self.recovering = True
         self.contact_recoveries += 1
-        self.supervisor.contact_lost()
+        self._lift_run = 0
+        if kind == "contact_lost":
+            self.supervisor.contact_lost()
+        else:
+            self.supervisor.flag(kind)
         self._above = 0
         self.z_cmd = self.x_f = z_m
         self.residual = 0.0
@@ -220,16 +344,22 @@ class ForceTrackingController:
 
     def _approach(self, z_m: float, f_z_n: float) -> float:
         cfg = self.cfg.dfc
-        if f_z_n > cfg.contact_threshold_n:
+        if self._tare_left > 0:
+            # Contact counts only after the tare (a biased sensor must not fake a touch).
+            f_z_n = 0.0 if self._tare_sample(f_z_n) else f_z_n - self._tare_applied
+        # A re-approach touches down near where the tip touched before: force read higher
+        # up is no contact (a drifting sensor must not start the DFC in the air).
+        if f_z_n > cfg.contact_threshold_n and not z_m > self._z_touch + self._lift_m:
             self._above += 1
         else:
             self._above = 0
         if self._above >= self._confirm_steps:
             self.mode = CONTACT
             self.recovering = False
-            self._z_contact = z_m
+            self._z_contact = self._z_touch = z_m
             self.dfc.reset(self.z_cmd)
             self.bled_m = 0.0
+            self.supervisor.contact_started()
             return self.z_cmd
         self.z_cmd -= cfg.approach_speed_mps * self.dt
         self.x_f = self.z_cmd

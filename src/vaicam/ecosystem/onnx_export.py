@@ -172,6 +172,14 @@ def _metadata(layout: StateLayout, module, meta: dict[str, Any]) -> dict[str, st
         "vaicam.source_created_utc": str(meta.get("created_utc", "")),
         "vaicam.source_val_loss": json.dumps(meta.get("val_loss")),
         "vaicam.dataset_fingerprint": json.dumps(meta.get("dataset_fingerprint", {})),
+        # What the supervisor checks the model against (vaicam.ma.envelope): the input
+        # normalisation and, when the checkpoint has it, its training envelope.
+        "vaicam.input_stats": json.dumps({
+            "layout": {"state_columns": list(layout.state_columns),
+                       "action_column": layout.action_column},
+            "normalization": {k: meta.get("normalization", {}).get(k) for k in
+                              ("x_mean", "x_std")},
+            "envelope": meta.get("envelope")}),
     }
 
 

@@ -9,7 +9,11 @@ A checkpoint folder holds
 * ``model.json``: format version, state layout (name, columns, action column),
   architecture, normalisation statistics (as lists, for humans and checks),
   training config, dataset fingerprint, package version, validation loss, best
-  epoch, the shapes of all tensors and the SHA-256 of ``model.safetensors``.
+  epoch, the shapes of all tensors and the SHA-256 of ``model.safetensors``, and
+  the training envelope (``envelope``: input ranges, training speed, one-step and
+  validation quantiles; :mod:`vaicam.ma.envelope`), which the supervisor derives
+  its model thresholds from (older checkpoints lack it: the supervisor falls back
+  to z-score limits with a warning).
 
 Both files are written atomically, the JSON last, so a folder whose JSON is
 present and matches its weights file is complete. :func:`load_checkpoint` turns
@@ -63,7 +67,8 @@ def _module_of(model: EnsembleModel | BatchedEnsemble) -> BatchedEnsemble:
 def save_checkpoint(model: EnsembleModel | BatchedEnsemble, out_dir: str | Path,
                     layout: StateLayout, cfg: Any, history: dict[str, Any],
                     dataset_fingerprint: dict[str, Any],
-                    extra: dict[str, Any] | None = None) -> Path:
+                    extra: dict[str, Any] | None = None,
+                    envelope: dict[str, Any] | None = None) -> Path:
     """Write ``model.safetensors`` and ``model.json`` into ``out_dir`` (atomically).
 
     Args:
@@ -74,6 +79,9 @@ def save_checkpoint(model: EnsembleModel | BatchedEnsemble, out_dir: str | Path,
         history: the training history of :func:`~vaicam.ma.train.train_ensemble`.
         dataset_fingerprint: identifies the training data (e.g. dataset SHA-256s).
         extra: anything else to record (JSON-able).
+        envelope: the training envelope (:func:`vaicam.ma.envelope.compute_envelope`):
+            input ranges, training speed, one-step and validation quantiles the
+            supervisor derives its thresholds from.
 
     Returns:
         The checkpoint folder.
@@ -118,6 +126,8 @@ def save_checkpoint(model: EnsembleModel | BatchedEnsemble, out_dir: str | Path,
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
         "extra": extra or {},
     }
+    if envelope is not None:
+        meta["envelope"] = envelope
     meta = jsonable(meta)
     atomic_write_bytes(out / WEIGHTS_FILE, blob)
     atomic_write_json(out / META_FILE, meta)  # last: the folder is complete once this exists
@@ -324,4 +334,4 @@ def load_checkpoint(model_dir: str | Path, expected_layout: str | None = None) -
                               f"the one in {WEIGHTS_FILE}")
     module = BatchedEnsemble(arch["n_in"], arch["n_out"], arch["hidden"], arch["members"])
     module.load_state_dict(tensors, strict=True)
-    return EnsembleModel(module, layout, meta)
+    return EnsembleModel(module, layout, meta, source=str(root))

@@ -236,6 +236,7 @@ class EnsembleModel:
     module: BatchedEnsemble
     layout: StateLayout
     metadata: dict[str, Any] = field(default_factory=dict)
+    source: str = ""   # the checkpoint folder it was loaded from ("" if built in memory)
 
     def __post_init__(self) -> None:
         n_state = self.layout.n_state
@@ -287,6 +288,12 @@ class EnsembleModel:
 
     def predictor(self, max_candidates: int = 256) -> FastEnsemblePredictor:
         """A numpy :class:`~vaicam.ma.predictor.FastEnsemblePredictor` for the control loop."""
+        from vaicam.ma.envelope import InputStats
         from vaicam.ma.predictor import FastEnsemblePredictor
 
-        return FastEnsemblePredictor(self, max_candidates=max_candidates)
+        pred = FastEnsemblePredictor(self, max_candidates=max_candidates)
+        if self.metadata.get("layout") and self.metadata.get("normalization"):
+            # The supervisor's thresholds come from the checkpoint (vaicam.ma.envelope).
+            pred.input_stats = InputStats.from_metadata(
+                self.metadata, source=self.source)
+        return pred

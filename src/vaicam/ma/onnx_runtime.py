@@ -70,6 +70,25 @@ def layout_from_metadata(meta: dict[str, str], path: Path) -> StateLayout:
     return layout
 
 
+def input_stats_from_metadata(meta: dict[str, str], path: Path):
+    """The :class:`~vaicam.ma.envelope.InputStats` an export carries (None: exported by
+    a vaicam without them)."""
+    import json
+
+    from vaicam.ma.envelope import InputStats
+
+    raw = meta.get("vaicam.input_stats")
+    if not raw:
+        return None
+    try:
+        d = json.loads(raw)
+        if d.get("envelope") is None:
+            d.pop("envelope", None)
+        return InputStats.from_metadata(d, source=str(path))
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
 class OnnxForcePredictor:
     """:class:`~vaicam.ma.layouts.ForcePredictor` over an exported file (onnxruntime).
 
@@ -85,6 +104,8 @@ class OnnxForcePredictor:
         self._sess = open_session(ort, self.path, threads)
         self.metadata = dict(self._sess.get_modelmeta().custom_metadata_map)
         self.layout = layout_from_metadata(self.metadata, self.path)
+        #: The supervisor's statistics (vaicam.ma.envelope), from the export's metadata.
+        self.input_stats = input_stats_from_metadata(self.metadata, self.path)
         ns = self.layout.n_state
         self._fi = self.layout.force_index
         self._x = np.zeros((int(max_candidates), ns + 1), dtype=np.float32)

@@ -15,9 +15,10 @@ _COLUMNS = ("z_m", "zdot_mps", "v_tan_mps", "f_z_n", "z_cmd_m", "in_contact", "p
 
 
 def load_transitions(data_dir: str | Path, layout_name: str, split: str, stride: int,
-                     max_transitions: int | None, seed: int):
-    """Transitions of one split of a dataset (checksums verified)."""
-    from vaicam.ma.transitions import build_transitions
+                     max_transitions: int | None, seed: int, with_speed: bool = False):
+    """Transitions of one split of a dataset (checksums verified); ``with_speed`` also
+    returns the tangential speed of the contact rows of that split (any layout)."""
+    from vaicam.ma.transitions import build_transitions, contact_column
 
     ds = load_dataset(data_dir, verify=True)
     entries = ds.episodes(split)
@@ -28,8 +29,11 @@ def load_transitions(data_dir: str | Path, layout_name: str, split: str, stride:
     # the layout's own columns too (DMA-P needs y_m), each once
     columns = list(dict.fromkeys((*_COLUMNS, *layout.state_columns, layout.action_column)))
     episodes = [ds.read(e, columns=columns) for e in entries]
-    return build_transitions(episodes, layout, stride=stride,
-                             max_transitions=max_transitions, seed=seed)
+    X, Y = build_transitions(episodes, layout, stride=stride, max_transitions=max_transitions,
+                             seed=seed)
+    if with_speed:
+        return X, Y, contact_column(episodes, "v_tan_mps", stride)
+    return X, Y
 
 
 def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
@@ -43,23 +47,28 @@ def train_model(data_dir: str | Path, layout_name: str, out_dir: str | Path,
     Returns the training history.
     """
     from vaicam.ma.checkpoint import save_checkpoint
+    from vaicam.ma.envelope import compute_envelope
     from vaicam.ma.train import plot_loss_curve, train_ensemble
 
     cfg = cfg or default_config()
     ec = cfg.ensemble
     layout = get_layout(layout_name)
-    out = ensure_writable_dir(out_dir)
-    X, Y = load_transitions(data_dir, layout_name, "train", ec.stride, ec.max_train_transitions,
-                            seed)
+    X, Y, speed = load_transitions(data_dir, layout_name, "train", ec.stride,
+                                   ec.max_train_transitions, seed, with_speed=True)
     # Validation: same stride, capped at a third of the training cap (each validation
     # transition costs about a third of a training one per epoch).
     Xv, Yv = load_transitions(data_dir, layout_name, "val", ec.stride,
                               max(1000, ec.max_train_transitions // 3), seed + 1)
+    fingerprint = dataset_fingerprint(data_dir)
+    out = ensure_writable_dir(out_dir)   # the inputs are valid: only now create the folder
     model, history = train_ensemble(X, Y, Xv, Yv, layout, ec, seed=seed, progress=progress,
                                     threads=threads)
-    fingerprint = dataset_fingerprint(data_dir)
+    # The envelope the supervisor checks the model against (vaicam.ma.envelope): from the
+    # training and validation data only.
+    envelope = compute_envelope(model, layout, X, Y, Xv, Yv, speed)
     save_checkpoint(model, out, layout, ec, history, fingerprint,
-                    extra={"data_dir": str(Path(data_dir).resolve()), "seed": seed})
+                    extra={"data_dir": str(Path(data_dir).resolve()), "seed": seed},
+                    envelope=envelope)
     plot_loss_curve(history, out / "loss_curve.png")
     return history
 

@@ -179,6 +179,9 @@ class FastEnsemblePredictor:
         self.hidden = H = w.hidden
         self.input_mean: tuple[float, ...] = w.input_mean
         self.input_std: tuple[float, ...] = w.input_std
+        #: The training envelope (vaicam.ma.envelope.InputStats), set by
+        #: EnsembleModel.predictor() from the checkpoint; None: only mean/std are known.
+        self.input_stats = None
         self._sc_aug = np.ones(layout.n_state + 1, dtype=dt)           # [s - mu_s, 1]
         self._sc = self._sc_aug[:layout.n_state]
         # L1[m] = [w1a[m] / sigma_a; c[m]] (M, 2, H1+1): row 0 = action row of W1

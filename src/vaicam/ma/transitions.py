@@ -163,3 +163,18 @@ def transitions_fingerprint(X: np.ndarray, Y: np.ndarray) -> dict[str, Any]:
         h.update(a.tobytes())
     return {"n_transitions": int(X.shape[0]), "n_in": int(X.shape[1]),
             "n_out": int(Y.shape[1]), "sha256": h.hexdigest()}
+
+
+def contact_column(episodes: Iterable[Any] | Mapping[str, Any], name: str,
+                   stride: int = 1) -> np.ndarray:
+    """Values of column ``name`` at the rows :func:`build_transitions` uses (rows k of the
+    usable pairs, every ``stride``-th), whether or not the column is a model input
+    (e.g. the tangential speed of SMA training data, for the model's envelope)."""
+    out: list[np.ndarray] = []
+    for index, episode in enumerate(_as_episode_list(episodes)):
+        arr = _float_column(episode, name, index)
+        if arr.shape[0] < 2:
+            continue
+        k = _usable_pairs(episode, index, arr.shape[0])[::int(stride)]
+        out.append(arr[k])
+    return np.concatenate(out) if out else np.zeros(0)

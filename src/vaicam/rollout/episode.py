@@ -155,11 +155,7 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     inj = None
     if faults:
         inj = make_injector(faults, cfg.plant.timestep_s, seed=cfg.episode.seed)
-        for spec in inj.episode_level:      # ood_speed: the line itself changes
-            if position_ref is not None:
-                raise VaicamError(f"fault {spec} needs the episode's own line reference "
-                                  "(no explicit position_ref)")
-            cfg = override(cfg, "episode", speed_mps=spec.params["speed"])
+        cfg = _episode_level_faults(cfg, inj, position_ref, plant)
     e = cfg.episode
     pos_ref = position_ref if position_ref is not None else build_position_reference(cfg)
     f_ref_fn = force_ref if force_ref is not None else SineForce(
@@ -186,6 +182,24 @@ def run_episode(cfg: VaicamConfig, position_ref=None, force_ref: SineForce | Non
     finally:
         if inj is not None:
             inj.finish()
+
+
+def _episode_level_faults(cfg: VaicamConfig, inj, position_ref, plant) -> VaicamConfig:
+    """Apply the faults that change the episode itself: ``ood_speed`` (the line's speed)
+    and ``stiffness`` (the table's contact time constant / sqrt(scale))."""
+    for spec in inj.episode_level:
+        if spec.kind == "ood_speed":
+            if position_ref is not None:
+                raise VaicamError(f"fault {spec} needs the episode's own line reference "
+                                  "(no explicit position_ref)")
+            cfg = override(cfg, "episode", speed_mps=spec.params["speed"])
+        else:
+            if plant is not None or cfg.plant.surface != "default":
+                raise VaicamError(f"fault {spec} needs the default surface and a plant "
+                                  "built for the episode (no explicit plant)")
+            tc = cfg.plant.contact_timeconst_s / math.sqrt(spec.params["scale"])
+            cfg = override(cfg, "plant", contact_timeconst_s=tc)
+    return cfg
 
 
 def _bind_hooks(hooks, plant: Plant, cycle: ControlCycle, noise: np.ndarray, pos: np.ndarray,

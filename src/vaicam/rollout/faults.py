@@ -30,9 +30,17 @@ ood_speed       the line runs at ``speed`` [m/s] (episode       speed=1.0 (train
                 level: onset = line start, whole line)         <= 0.6 m/s)
 surface_drop    the table top moves down by ``drop`` [m]       start=1, duration=inf,
                 (``plant.model.geom_pos``; restored after)     drop=0.005
+stiffness       the table's contact stiffness x ``scale``      scale=0.5 (episode level:
+                (``plant.contact_timeconst_s`` / sqrt(scale);  the whole episode; the
+                models were trained on scale 1)                default surface only)
+bias            ``value`` [N] added to the reading from the    value=-5 (episode level:
+                first period on (an F/T offset; the approach  from the first period)
+                tares it)
 ==============  =============================================  ==========================
 
-A negative drift (the sensor reads low) is the dangerous sign: the force loop
+``bias`` has no onset for the time to fallback: the tare of the approach removes it
+before the line starts (``tares_n`` in the metrics). A negative drift (the sensor
+reads low) is the dangerous sign: the force loop
 presses harder by the bias. Only the controller's view is corrupted: the plant,
 its friction model and the logged truth (``f_z_true_n``, positions) are not.
 The logged ``f_z_n`` is the reading the controller used (the supervisor's last
@@ -72,7 +80,14 @@ FAULT_KINDS: dict[str, tuple[dict[str, float], tuple[str, ...], str]] = {
     "ood_speed": ({"speed": 1.0}, ("speed",), "the line runs at speed [m/s] (episode level)"),
     "surface_drop": ({"start": 1.0, "duration": math.inf, "drop": 0.005}, ("drop",),
                      "the table top moves down by drop [m]"),
+    "stiffness": ({"scale": 0.5}, ("scale",),
+                  "contact stiffness of the table x scale (episode level)"),
+    "bias": ({"value": -5.0}, ("value",),
+             "value [N] added to the reading from the first period on (episode level)"),
 }
+#: Faults that act on the whole episode (no start/duration): they change the line, the
+#: plant, or the sensor from the first period on.
+EPISODE_KINDS = ("ood_speed", "stiffness", "bias")
 SENSOR_KINDS = ("dropout", "nan_force", "nan_state", "spike", "drift", "frozen", "delay")
 MODEL_KINDS = ("nan_model", "garbage_model")
 _TIMING_KEYS = ("start", "duration", "steps")
@@ -101,8 +116,9 @@ class FaultSpec:
         return max(1, round(self.duration_s / dt))
 
     def __str__(self) -> str:
-        if self.kind == "ood_speed":
-            return f"ood_speed:speed={_num(self.params['speed'])}"
+        if self.kind in EPISODE_KINDS:
+            return f"{self.kind}:" + ",".join(f"{k}={_num(v)}"
+                                              for k, v in sorted(self.params.items()))
         parts = [f"start={_num(self.start_s)}"]
         parts.append(f"steps={self.steps}" if self.steps is not None
                      else f"duration={_num(self.duration_s)}")
@@ -127,7 +143,7 @@ def parse_fault(text: str) -> FaultSpec:
         raise FaultSpecError(f"unknown fault kind {kind!r} in {text!r}; valid kinds: "
                              + ", ".join(FAULT_KINDS))
     defaults, extra, _ = FAULT_KINDS[kind]
-    allowed = set(extra) if kind == "ood_speed" else set(_TIMING_KEYS) | set(extra)
+    allowed = set(extra) if kind in EPISODE_KINDS else set(_TIMING_KEYS) | set(extra)
     given: dict[str, float] = {}
     for item in filter(None, (p.strip() for p in rest.split(","))):
         key, eq, raw = item.partition("=")
@@ -182,6 +198,10 @@ def _validated(kind: str, v: dict[str, float]) -> FaultSpec:
         raise bad(f"speed must be in (0, 1] m/s, got {v['speed']!r}")
     if kind == "surface_drop" and not (0.0 < v["drop"] <= 0.05):
         raise bad(f"drop must be in (0, 0.05] m, got {v['drop']!r}")
+    if kind == "stiffness" and not (0.05 <= v["scale"] <= 6.0):
+        raise bad(f"scale must be in [0.05, 6], got {v['scale']!r}")
+    if kind == "bias" and not (math.isfinite(v["value"]) and abs(v["value"]) <= 100.0):
+        raise bad(f"value must be a finite force in [-100, 100] N, got {v['value']!r}")
     return FaultSpec(kind, float(start), float(duration), steps, dict(v))
 
 
@@ -262,6 +282,7 @@ class FaultInjector:
         if any(s.kind == "frozen" for s in self.specs):
             lags.append(1)
         self._hist = np.zeros(max(lags, default=0) + 1)
+        self._bias = sum(s.params["value"] for s in self.specs if s.kind == "bias")
         self._windows: list[tuple[FaultSpec, int, int]] = []
         self._frozen: dict[int, float] = {}
         self._dropped: set[int] = set()
@@ -272,7 +293,8 @@ class FaultInjector:
     # ----------------------------------------------------------------- set-up
     @property
     def episode_level(self) -> list[FaultSpec]:
-        return [s for s in self.specs if s.kind == "ood_speed"]
+        """The specs that change the episode itself (``ood_speed``, ``stiffness``)."""
+        return [s for s in self.specs if s.kind in ("ood_speed", "stiffness")]
 
     def bind(self, plant, optimizer):
         """Remember the plant; return the optimizer to use (model faults: a rebuilt one)."""
@@ -288,8 +310,11 @@ class FaultInjector:
     def line_started(self, k: int) -> None:
         self.k_line = k
         for s in self.specs:
-            k_on = k if s.kind == "ood_speed" else k + round(s.start_s / self.dt)
-            n = None if s.kind == "ood_speed" else s.n_steps(self.dt)
+            if s.kind == "bias":
+                continue                      # active from the first period (see apply)
+            episode = s.kind in EPISODE_KINDS
+            k_on = k if episode else k + round(s.start_s / self.dt)
+            n = None if episode else s.n_steps(self.dt)
             self._windows.append((s, k_on, k_on + n if n is not None else 1 << 62))
 
     def finish(self) -> None:
@@ -307,6 +332,9 @@ class FaultInjector:
             h[1:] = h[:-1]
             h[0] = f
         self.active = False
+        if self._bias != 0.0:                # an F/T offset from the first period on
+            f += self._bias                  # (no onset: the approach's tare handles it)
+            self.active = True
         if self.k_line is None:
             return f
         model_mode = _NONE

@@ -19,7 +19,7 @@ FLOAT_COLUMNS = ("t_s", "x_m", "y_m", "z_m", "xdot_mps", "ydot_mps", "zdot_mps",
 BOOL_COLUMNS = ("in_contact", "fallback", "tau_limit_hit")
 #: Supervisor columns, stored after the schema's (kept out of BOOL_COLUMNS, whose
 #: order other modules rely on).
-SUPERVISOR_COLUMNS = ("sensor_hold", "contact_recovery", "fault_active")
+SUPERVISOR_COLUMNS = ("sensor_hold", "contact_recovery", "fault_active", "chatter_hold")
 
 
 class EpisodeLog:
@@ -43,7 +43,7 @@ class EpisodeLog:
         :class:`~vaicam.control.cycle.ControlCycle`) and the torque it sent."""
         (c_t, c_x, c_y, c_z, c_xd, c_yd, c_zd, c_v, c_f, c_ft, c_fn, c_fr, c_zr, c_xf, c_zc,
          c_r, c_sp) = self._floats
-        b_c, b_fb, b_lim, b_hold, b_rec, b_fault = self._bools
+        b_c, b_fb, b_lim, b_hold, b_rec, b_fault, b_chat = self._bools
         ctrl = cycle.force
         p, tw = st.tip_pos_m, st.tip_twist
         c_t[k] = t
@@ -65,6 +65,8 @@ class EpisodeLog:
         b_hold[k] = ctrl.hold
         b_rec[k] = ctrl.recovering
         b_fault[k] = fault_active
+        # the residual is held at 0 because of the chatter response (not a fault reaction)
+        b_chat[k] = ctrl.fallback and ctrl.supervisor.untrusted_by == "model_chatter"
         self.phase[k] = phase
         self.tau[k] = tau
 
