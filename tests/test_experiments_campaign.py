@@ -25,17 +25,28 @@ def campaign(tmp_path_factory):
     faults = ["none", "dropout:steps=20", "spike:value=200", "nan_model:steps=50",
               "surface_drop"]
     result = run_campaign(out, seeds=1, faults=faults, workers=2, progress=False,
-                          cfg=from_dict(TINY))
+                          cfg=from_dict(TINY), model_seeds=2)
     return out, result
 
 
 def test_campaign_writes_cases_and_every_case_survives(campaign):
     out, result = campaign
     data = json.loads((out / "faults.json").read_text())
-    assert (out / "models" / "sma" / "model.json").is_file()
-    assert (out / "models" / "dma" / "model.json").is_file()
+    for name in ("sma", "dma", "sma-train1", "dma-train1"):      # 2 training seeds each
+        assert (out / "models" / name / "model.json").is_file()
     cases = data["cases"]
     assert len(cases) == 5 * 3
+    # one episode per model seed for the learned controllers, aggregated per case
+    assert len(data["episodes"]) == 5 * (1 + 2 + 2)
+    assert {c["model_seeds"] for c in cases if c["controller"] != "dfc"} == {2}
+    assert data["chatter_response"] == "fallback"
+    for c in cases:
+        eps = [e for e in data["episodes"] if (e["fault"], e["controller"]) ==
+               (c["fault"], c["controller"])]
+        assert c["survived"] == all(e["survived"] for e in eps)
+        assert c["max_f_z_n"] == max(e["max_f_z_n"] for e in eps)
+        assert {"rmse_true_n", "force_hf_rms_n", "residual_flips_per_s",
+                "governor_steps"} <= set(c)
     keys = {"fault", "controller", "seed", "survived", "invariant_violations", "fallback_steps",
             "time_to_fallback_ms"}
     assert all(keys <= set(c) for c in cases)
@@ -50,6 +61,7 @@ def test_campaign_writes_cases_and_every_case_survives(campaign):
     assert not by[("nan_model:steps=50", "dfc")]["applicable"]
     md = (out / "faults.md").read_text()
     assert "15/15 cases survived" in md and "| `surface_drop" in md
+    assert "2 model seed(s)" in md and "RMSE true N" in md and "yes (2/2)" in md
 
 
 def test_campaign_cli_reuses_models_and_reports(campaign, capsys, monkeypatch):

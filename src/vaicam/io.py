@@ -1,8 +1,19 @@
-"""Atomic file output and checksums.
+"""Atomic file output, checksums and the output-folder lock.
 
 Every file vaicam writes goes to a temporary file in the same folder first and
 is then renamed over the target (``os.replace`` is atomic on POSIX), so an
 interrupted run never leaves a half-written file behind.
+
+Two processes must not write one output folder at once (their stages and
+caches would interleave): :func:`output_folder` creates the folder and holds an
+exclusive lock on it (``fcntl.flock`` on ``OUT/.vaicam.lock``, which holds the
+holder's pid) for as long as the command runs; a second ``reproduce`` /
+``collect`` / ``experiment`` / ``faults`` on the same ``--out`` fails at once
+with a one-line error naming that pid. The lock is released by the kernel when
+the holder exits, also on a crash, so a stale lock file is harmless. Within one
+process the lock is re-entrant (``reproduce`` holds OUT while its stages hold
+their sub-folders). Commands validate their inputs before they call
+:func:`output_folder`, so a failed run leaves no empty folder behind.
 """
 
 from __future__ import annotations
@@ -79,6 +90,57 @@ def ensure_writable_dir(path: str | Path) -> Path:
     except OSError as exc:
         raise VaicamError(f"output folder {p} is not writable: {exc.strerror}") from None
     return p
+
+
+LOCK_FILE = ".vaicam.lock"
+#: Folders this process holds the lock of (real path -> nesting depth).
+_HELD: dict[str, int] = {}
+
+
+class OutputLockedError(VaicamError):
+    """Another process holds the output folder's lock."""
+
+
+@contextlib.contextmanager
+def output_folder(path: str | Path) -> Iterator[Path]:
+    """Create ``path`` (writable) and hold its exclusive lock while the block runs.
+
+    Raises:
+        OutputLockedError: another process holds it (the message names its pid).
+        VaicamError: the folder cannot be created or written.
+    """
+    p = ensure_writable_dir(path)
+    key = os.path.realpath(p)
+    if key in _HELD:                      # re-entrant within this process
+        _HELD[key] += 1
+        try:
+            yield p
+        finally:
+            _HELD[key] -= 1
+        return
+    try:
+        import fcntl
+    except ImportError:                   # no flock (Windows): no lock
+        yield p
+        return
+    fd = os.open(p / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666 & ~_UMASK)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.read(fd, 64).decode("ascii", "replace").strip() or "unknown"
+        os.close(fd)
+        raise OutputLockedError(f"output folder {p} is in use by another vaicam process "
+                                f"(pid {holder}); wait for it to finish or choose another "
+                                "--out") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{os.getpid()}\n".encode())
+    _HELD[key] = 1
+    try:
+        yield p
+    finally:
+        del _HELD[key]
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
 
 
 def jsonable(obj: Any) -> Any:

@@ -25,8 +25,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from vaicam.rollout.episode import run_episode
 
     cfg = resolve_config(args)
+    optimizer, layout = make_residual_controller(cfg, args.model)   # before the folder
     out = ensure_writable_dir(args.out)
-    optimizer, layout = make_residual_controller(cfg, args.model)
     res = run_episode(cfg, optimizer=optimizer, layout=layout, progress=not args.no_progress,
                       faults=args.fault)
     write_episode(out / "episode.parquet", res.columns,
@@ -37,7 +37,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.plot:
         plot_episode(res.columns, out / "episode.png",
                      title=f"{m['controller']} at {m['speed_mps']} m/s: RMSE {m['rmse_n']:.3f} N")
-    print(f"{m['controller']}: rmse {m['rmse_n']:.4f} N, max f_z {m['max_f_z_n']:.2f} N, "
+    print(f"{m['controller']}: rmse {m['rmse_n']:.4f} N (true force {m['rmse_true_n']:.4f} N), "
+          f"max f_z {m['max_f_z_n']:.2f} N, "
           f"status {m['status']}, {m['steps']} steps in {m['wall_time_s']:.2f} s "
           f"({m['realtime_factor']:.1f}x real time) -> {out}")
     return 0

@@ -16,7 +16,7 @@ from vaicam.errors import ConfigError
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from vaicam.io import ensure_writable_dir
+    from vaicam.io import output_folder
 
     if args.which == "extensions":
         return cmd_extensions(args)
@@ -24,7 +24,25 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if missing:
         raise ConfigError(f"experiment {args.which} needs {' '.join(missing)} "
                           "(model and dataset folders, e.g. from 'vaicam reproduce')")
-    ensure_writable_dir(args.out)
+    positive_workers(args)
+    _check_inputs(args)                  # before the output folder exists
+    with output_folder(args.out):
+        return _run_experiment(args)
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    """Fail on a wrong model or dataset folder before anything is created."""
+    from vaicam.data.episodes import load_dataset
+    from vaicam.ma.checkpoint import load_checkpoint
+
+    for layout in ("sma", "dma"):
+        if getattr(args, layout, None) is not None:
+            load_checkpoint(getattr(args, layout), expected_layout=layout)
+    if getattr(args, "test", None) is not None:
+        load_dataset(args.test, verify=False)
+
+
+def _run_experiment(args: argparse.Namespace) -> int:
     if args.which == "ma":
         from vaicam.experiments.experiment_ma import run_experiment_ma
         from vaicam.experiments.report import ma_table_markdown
@@ -50,15 +68,20 @@ def cmd_extensions(args: argparse.Namespace) -> int:
         extensions_table_markdown,
         run_experiment_extensions,
     )
-    from vaicam.io import ensure_writable_dir
+    from vaicam.io import output_folder
 
-    ensure_writable_dir(args.out)
     models = {k: v for k, v in (("sma", args.sma), ("dma", args.dma)) if v is not None}
     ctrls = tuple(args.controllers.split(",")) if args.controllers else EXT_CONTROLLERS
-    ext = run_experiment_extensions(args.profile, args.out, cfg=resolve_config(args),
-                                    models=models, workers=positive_workers(args),
-                                    progress=not args.no_progress, executor=executor_of(args),
-                                    controllers=ctrls)
+    unknown = [c for c in ctrls if c not in EXT_CONTROLLERS]
+    if unknown:
+        raise ConfigError(f"unknown controller(s) {unknown}; valid: {', '.join(EXT_CONTROLLERS)}")
+    cfg = resolve_config(args)
+    workers = positive_workers(args)
+    _check_inputs(args)
+    with output_folder(args.out):
+        ext = run_experiment_extensions(args.profile, args.out, cfg=cfg, models=models,
+                                        workers=workers, progress=not args.no_progress,
+                                        executor=executor_of(args), controllers=ctrls)
     print(extensions_table_markdown(ext))
     print(f"-> {args.out}")
     return 0
@@ -97,9 +120,11 @@ def cmd_faults(args: argparse.Namespace) -> int:
     result = run_campaign(args.out, seeds=args.seeds, profile=args.profile, sma=args.sma,
                           dma=args.dma, workers=args.workers, faults=faults,
                           controllers=args.controllers, progress=not args.no_progress,
-                          epochs=args.epochs, cfg=cfg)
+                          epochs=args.epochs, cfg=cfg, model_seeds=args.model_seeds,
+                          chatter_response=args.chatter_response)
     s = result["summary"]
-    print(f"fault campaign: {s['survived']}/{s['total']} cases survived, slowest time to "
+    print(f"fault campaign: {s['survived']}/{s['total']} cases survived, peak force "
+          f"{fmt_value(s['peak_force_n'])} N ({s['peak_case']}), slowest time to "
           f"fallback {fmt_value(s['slowest_time_to_fallback_ms'])} ms ({s['slowest_case']}) "
           f"-> {Path(args.out) / 'faults.md'}")
     return 0
@@ -213,12 +238,17 @@ def _add_bench(sub) -> None:
 
 
 def _add_faults(sub) -> None:
-    from vaicam.experiments.campaign import CAMPAIGN_LINES, CONTROLLERS
+    from vaicam.experiments.campaign import CAMPAIGN_LINES, CHATTER_RESPONSES, CONTROLLERS
 
     f = sub.add_parser("faults", help="fault-injection campaign (every fault x "
                                       "dfc/oracle/vaicam x seeds)")
     f.add_argument("--out", type=Path, required=True, help="output folder (faults.md, .json)")
     f.add_argument("--seeds", type=int, default=1, help="seeds per case (default 1)")
+    f.add_argument("--model-seeds", type=int, default=1,
+                   help="training seeds of the learned controllers' models (default 1); a "
+                        "case survives only if it survives with every one")
+    f.add_argument("--chatter-response", choices=CHATTER_RESPONSES, default="fallback",
+                   help="safety.supervisor.chatter_response of every case (default fallback)")
     f.add_argument("--profile", choices=tuple(CAMPAIGN_LINES), default="quick",
                    help="quick: 0.6 m line, paper: 1.2 m line")
     f.add_argument("--sma", type=Path, help="SMA model folder (default: train a quick one "

@@ -36,6 +36,14 @@ def model_is_complete(model_dir: str | Path, data_dir: str | Path) -> bool:
         return False
 
 
+def model_folder(root: Path, layout: str, train_seed: int, data_seed: int = 0) -> Path:
+    """``root/models/<layout>`` for the data seed's own training seed, else
+    ``root/models/<layout>-train<k>`` (the same data, another training seed)."""
+    if train_seed == data_seed:
+        return root / "models" / layout
+    return root / "models" / f"{layout}-train{train_seed}"
+
+
 def ensure_models(root: Path, layouts, data_profile: str, cfg: VaicamConfig, seed: int = 0,
                   workers: int | None = None, progress: bool = True, executor=None,
                   given: dict[str, str | Path] | None = None,
@@ -47,23 +55,38 @@ def ensure_models(root: Path, layouts, data_profile: str, cfg: VaicamConfig, see
     collected into ``root/data/<protocol>`` (both reused when complete), side by
     side in worker processes, with ``cfg.ensemble`` (``epochs`` overrides its epochs).
     """
+    seeded = ensure_seeded_models(root, layouts, data_profile, cfg, (seed,), seed=seed,
+                                  workers=workers, progress=progress, executor=executor,
+                                  given=given, epochs=epochs)
+    return {name: dirs[0] for name, dirs in seeded.items()}
+
+
+def ensure_seeded_models(root: Path, layouts, data_profile: str, cfg: VaicamConfig,
+                         train_seeds, seed: int = 0, workers: int | None = None,
+                         progress: bool = True, executor=None,
+                         given: dict[str, str | Path] | None = None,
+                         epochs: int | None = None) -> dict[str, list[Path]]:
+    """Like :func:`ensure_models`, with one model per training seed in ``train_seeds``
+    (all on the data of ``seed``; folders :func:`model_folder`). A layout in ``given``
+    is that one folder (one model, whatever ``train_seeds``)."""
     given = dict(given or {})
-    out: dict[str, Path] = {}
+    out: dict[str, list[Path]] = {}
     todo = []
     train_cfg = override(cfg, "ensemble", epochs=epochs) if epochs is not None else cfg
     for name in layouts:
         if name in given:
             load_checkpoint(given[name], expected_layout=name)     # fail early, one line
-            out[name] = Path(given[name])
+            out[name] = [Path(given[name])]
             continue
         proto = PROTOCOL_OF_LAYOUT[name]
         data = root / "data" / proto
         if not dataset_is_complete(data, proto, data_profile, seed):
             collect(proto, data_profile, data, seed=seed, workers=workers, cfg=cfg,
                     progress=progress, executor=executor)
-        out[name] = root / "models" / name
-        if not model_is_complete(out[name], data):
-            todo.append((str(data), name, str(out[name]), to_dict(train_cfg), seed))
+        out[name] = [model_folder(root, name, int(k), seed) for k in train_seeds]
+        for k, folder in zip(train_seeds, out[name], strict=True):
+            if not model_is_complete(folder, data):
+                todo.append((str(data), name, str(folder), to_dict(train_cfg), int(k)))
     if todo:
         # One torch thread per model, trained side by side (see vaicam.ma.pipeline).
         run_tasks(train_task, todo, workers=min(len(todo), workers or 2), desc="train",

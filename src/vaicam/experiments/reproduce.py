@@ -23,8 +23,9 @@ from typing import Any
 
 from vaicam.config import VaicamConfig, default_config, to_dict
 from vaicam.data.episodes import dataset_fingerprint
+from vaicam.errors import ConfigError
 from vaicam.experiments.models import model_is_complete
-from vaicam.io import atomic_write_json, ensure_writable_dir
+from vaicam.io import LOCK_FILE, atomic_write_json, output_folder
 from vaicam.rollout.collect import collect, dataset_is_complete
 
 
@@ -53,17 +54,32 @@ class _Timer:
 def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None = None,
               fresh: bool = False, cfg: VaicamConfig | None = None, progress: bool = True,
               executor=None, extensions: bool = False) -> dict[str, Any]:
-    """Run (or resume) the study; ``extensions`` adds Experiment III (DIR/extensions/)."""
+    """Run (or resume) the study; ``extensions`` adds Experiment III (DIR/extensions/).
+
+    ``out`` is locked while the study runs (:func:`vaicam.io.output_folder`): a second
+    process on the same folder fails at once; ``fresh`` empties it under the lock.
+    """
+    from vaicam.data.protocols import PROFILES
+
+    if profile not in PROFILES:       # validate before the folder exists
+        raise ConfigError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
+    with output_folder(out) as out:   # one process per output folder
+        if fresh:
+            for child in out.iterdir():
+                if child.name != LOCK_FILE:
+                    shutil.rmtree(child) if child.is_dir() else child.unlink()
+        return _reproduce(profile, out, seed, workers, cfg, progress, executor, extensions)
+
+
+def _reproduce(profile: str, out: Path, seed: int, workers: int | None,
+               cfg: VaicamConfig | None, progress: bool, executor,
+               extensions: bool) -> dict[str, Any]:
     from vaicam.experiments.experiment_control import run_experiment_control
     from vaicam.experiments.experiment_ma import run_experiment_ma
     from vaicam.experiments.report import write_report
     from vaicam.ma.pipeline import train_task
     from vaicam.runner import run_tasks
 
-    out = Path(out)
-    if fresh and out.exists():
-        shutil.rmtree(out)
-    out = ensure_writable_dir(out)
     for stale in out.rglob(".*.tmp"):  # temporary files of a killed run (never read)
         stale.unlink(missing_ok=True)
     cfg = cfg or default_config()

@@ -20,7 +20,7 @@ from vaicam.data.episodes import (
 )
 from vaicam.data.protocols import EpisodePlan, plan_protocol
 from vaicam.errors import VaicamError
-from vaicam.io import atomic_write_text, ensure_writable_dir, sha256_file
+from vaicam.io import atomic_write_text, output_folder, sha256_file
 from vaicam.rollout.metrics import deterministic_metrics
 from vaicam.rollout.plans import run_plan
 from vaicam.runner import run_tasks
@@ -58,20 +58,24 @@ def _collect_task(task: tuple[dict, dict, str]) -> dict[str, Any]:
 
 def collect(protocol: str, profile: str, out: str | Path, seed: int = 0, workers: int | None = None,
             cfg: VaicamConfig | None = None, progress: bool = True, executor=None) -> dict:
-    """Run a protocol with the DFC and write the dataset; returns the manifest."""
+    """Run a protocol with the DFC and write the dataset; returns the manifest.
+
+    The protocol is validated before ``out`` is created; ``out`` is locked while the
+    dataset is written (:func:`vaicam.io.output_folder`).
+    """
     cfg = cfg or default_config()
-    out = ensure_writable_dir(out)
     plans = plan_protocol(protocol, profile, seed)
     cfg_d = to_dict(cfg)
-    tasks = [(p.to_dict(), cfg_d, str(out)) for p in plans]
-    entries = run_tasks(_collect_task, tasks, workers=workers, desc=f"collect {protocol}",
-                        progress=progress, executor=executor)
-    for e in entries:
-        if e["metrics"] is None:  # reused: keep the metrics stored in the file
-            e["metrics"] = read_episode_metadata(out / e["file"]).get("metrics")
-    explore = max(p.params.get("exploration_m", 0.0) for p in plans)
-    return write_manifest(out, protocol, profile, seed, entries, cfg_d,
-                          extra={"exploration_m": explore})
+    with output_folder(out) as out:
+        tasks = [(p.to_dict(), cfg_d, str(out)) for p in plans]
+        entries = run_tasks(_collect_task, tasks, workers=workers, desc=f"collect {protocol}",
+                            progress=progress, executor=executor)
+        for e in entries:
+            if e["metrics"] is None:  # reused: keep the metrics stored in the file
+                e["metrics"] = read_episode_metadata(out / e["file"]).get("metrics")
+        explore = max(p.params.get("exploration_m", 0.0) for p in plans)
+        return write_manifest(out, protocol, profile, seed, entries, cfg_d,
+                              extra={"exploration_m": explore})
 
 
 def dataset_is_complete(out: str | Path, protocol: str, profile: str, seed: int) -> bool:
