@@ -174,6 +174,23 @@ def _trace_of(c: dict[str, np.ndarray]) -> dict[str, list[float]]:
             "residual_m": c["residual_m"][seg][idx].tolist()}
 
 
+#: The safety nets beyond the paper (docs/design.md section 13) and how they are counted.
+SAFETY_NET_COUNTS = ("governor_steps", "speed_beyond_steps", "chatter_steps",
+                     "chatter_fallback_steps")
+SAFETY_NET_EVENTS = ("lift_off", "force_bias", "tare_applied", "model_speed", "chatter")
+
+
+def _count_safety_nets(acc: dict[str, int], m: dict[str, Any]) -> None:
+    """Add one episode's safety-net activity to ``acc``: periods per net, and episodes
+    with each detection (absent in metrics of older runs: counted as 0)."""
+    acc["episodes"] += 1
+    for k in SAFETY_NET_COUNTS:
+        acc[k] += int(m.get(k) or 0)
+    det = m.get("faults_detected") or {}
+    for k in SAFETY_NET_EVENTS:
+        acc[f"episodes_{k}"] += int(bool(det.get(k)))
+
+
 def _dfc_from_dataset(ds, trace_plan: str | None) -> list[dict[str, Any]]:
     """DFC results of Experiment II read from the (checksum-verified) test dataset."""
     out = []
@@ -228,11 +245,17 @@ def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: s
         index = [("dfc", p) for p in plans] + index
         results = dfc_results + results
     per: dict[str, dict[float, list[float]]] = {c: defaultdict(list) for c in controllers}
+    per_true: dict[str, dict[float, list[float]]] = {c: defaultdict(list) for c in controllers}
+    holds: dict[str, int] = {c: 0 for c in controllers}
+    nets: dict[str, dict[str, int]] = {c: defaultdict(int) for c in controllers}
     fallback: dict[str, list[float]] = {c: [] for c in controllers}
     violations: dict[str, int] = {c: 0 for c in controllers}
     trace: dict[str, Any] = {}
     for (ctrl, p), r in zip(index, results, strict=True):
         per[ctrl][round(p.params["speed_mps"], 4)].append(r["metrics"]["rmse_n"])
+        per_true[ctrl][round(p.params["speed_mps"], 4)].append(r["metrics"]["rmse_true_n"])
+        holds[ctrl] += int(r["metrics"].get("sensor_hold_steps", 0) or 0)
+        _count_safety_nets(nets[ctrl], r["metrics"])
         fallback[ctrl].append(r["fallback_fraction"])
         violations[ctrl] += int(r["metrics"]["nonfinite_commands"]) + int(
             r["metrics"]["status"] != "completed")
@@ -246,5 +269,10 @@ def run_experiment_control(sma_dir: str | Path, dma_dir: str | Path, test_dir: s
                                     trace if len(trace) > 2 else None)
     control["fallback_fraction"] = {c: float(np.mean(fallback[c])) for c in controllers}
     control["episodes_not_completed_or_nonfinite"] = violations
+    # What the robot felt (rmse_n scores the held reading during a supervisor hold).
+    control["rmse_true_n"] = {c: [float(np.mean(per_true[c][v])) for v in speeds]
+                              for c in controllers}
+    control["sensor_hold_steps"] = holds
+    control["safety_nets"] = {c: dict(nets[c]) for c in controllers}
     atomic_write_json(out / "control.json", control)
     return control

@@ -154,6 +154,8 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, cfg: VaicamConf
 def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
     """Per controller, surface and speed: RMSE mean/std; ratios; safety counts."""
     per: dict[tuple, list[float]] = defaultdict(list)
+    per_true: dict[tuple, list[float]] = defaultdict(list)   # against the true force
+    holds: dict[str, int] = defaultdict(int)
     stops: dict[tuple, int] = defaultdict(int)
     viol: dict[str, int] = defaultdict(int)
     not_done: dict[str, int] = defaultdict(int)
@@ -163,8 +165,10 @@ def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
         cell = (ctrl, surface, round(p.params["speed_mps"], 4))
         if m["status"] == "completed" and m["rmse_n"] is not None:
             per[cell].append(m["rmse_n"])
+            per_true[cell].append(m.get("rmse_true_n", m["rmse_n"]))
         else:              # a safety stop: its partial-segment RMSE is not comparable
             stops[cell] += 1
+        holds[ctrl] += int(m.get("sensor_hold_steps", 0) or 0)
         iv = m.get("invariant_violations", 0)
         viol[ctrl] += int(sum(iv.values()) if isinstance(iv, dict) else iv)
         not_done[ctrl] += int(m["status"] != "completed")
@@ -177,6 +181,7 @@ def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
     rmse = {c: {s: {"mean": [stat(np.mean, per[c, s, v]) for v in speeds],
                     "std": [stat(np.std, per[c, s, v]) for v in speeds],
                     "n": [len(per[c, s, v]) for v in speeds],
+                    "mean_true": [stat(np.mean, per_true[c, s, v]) for v in speeds],
                     "stopped": [stops[c, s, v] for v in speeds]} for s in surfaces}
             for c in controllers}
 
@@ -196,6 +201,7 @@ def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
             "ratio_vaicam_p_over_vaicam": ratio("vaicam_p", "vaicam"),
             "ratio_hybrid_over_vaicam": ratio("hybrid", "vaicam"),
             "invariant_violations": dict(viol), "episodes_not_completed": dict(not_done),
+            "sensor_hold_steps": dict(holds),
             # share of line steps with the residual forced to 0 by the supervisor
             "fallback_fraction": {c: {s: float(np.mean(fallback[c, s])) if fallback[c, s]
                                       else 0.0 for s in surfaces} for c in controllers}}
@@ -224,6 +230,7 @@ def extensions_table_markdown(ext: dict[str, Any]) -> str:
             rb = (ext.get("ratio_vaicam_over_bound") or {}).get(s, [None] * (i + 1))[i]
             rp = (ext.get("ratio_vaicam_plus_over_vaicam") or {}).get(s, [None] * (i + 1))[i]
             lines.append(f"| {v:g} | " + " | ".join(cells) + f" | {_fmt(rb)} | {_fmt(rp)} |")
+        lines += _true_force_lines(ext, s, ctrls)
         fb = [f"{c} {100 * ext['fallback_fraction'][c][s]:.0f} %" for c in ctrls
               if c in MODEL_OF or c == "bound"]
         if fb:
@@ -239,6 +246,21 @@ def extensions_table_markdown(ext: dict[str, Any]) -> str:
                  + ", ".join(f"{c} {ext['episodes_not_completed'].get(c, 0)}" for c in ctrls)
                  + ".")
     return "\n".join(lines) + "\n"
+
+
+def _true_force_lines(ext: dict[str, Any], s: str, ctrls) -> list[str]:
+    """RMSE against the true contact force on surface ``s``, shown where a stop or a
+    sensor hold occurred (``rmse_n`` then scores a held or partial reading)."""
+    held = any(ext.get("sensor_hold_steps", {}).get(c, 0) for c in ctrls)
+    stopped = any(any(ext["rmse_n"][c][s].get("stopped", ())) for c in ctrls)
+    if not (held or stopped) or "mean_true" not in ext["rmse_n"][ctrls[0]][s]:
+        return []
+    rows = [f"| {v:g} | " + " | ".join(_fmt(ext["rmse_n"][c][s]["mean_true"][i])
+                                      for c in ctrls) + " |"
+            for i, v in enumerate(ext["speeds_mps"])]
+    return ["", "Against the true contact force (sensor holds: " + ", ".join(
+        f"{c} {ext.get('sensor_hold_steps', {}).get(c, 0)}" for c in ctrls) + "):", "",
+            "| v [m/s] | " + " | ".join(ctrls) + " |", "|---|" + "---|" * len(ctrls), *rows]
 
 
 def plot_extensions(ext: dict[str, Any], path: Path) -> None:

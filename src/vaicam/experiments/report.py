@@ -280,7 +280,26 @@ def control_table_markdown(control: Mapping[str, Any]) -> str:
         cells += [_fmt_paper(_paper_value(v, PAPER_CONTROL[k])) for k in ("eta_dfc",
                                                                          "eta_oracle")]
         rows.append(cells)
-    return _md_table(header, rows)
+    return _md_table(header, rows) + _true_force_table(control, ctrls)
+
+
+def _true_force_table(control: Mapping[str, Any], ctrls: Sequence[str]) -> str:
+    """What the robot felt: the RMSE against the true contact force (``rmse_true_n``).
+
+    ``rmse_n`` scores the reading the controller used; while the supervisor rejects
+    readings (a hold) that is its last accepted value. This table scores the simulator's
+    contact force instead, with the holds per controller (empty for older outputs).
+    """
+    true = control.get("rmse_true_n")
+    if not true:
+        return ""
+    holds = control.get("sensor_hold_steps", {})
+    header = ["Velocity [m/s]", *(f"{_label(c)} true [N]" for c in ctrls if c in true)]
+    rows = [[_fmt(v), *(_fmt(true[c][i]) for c in ctrls if c in true)]
+            for i, v in enumerate(control["speeds_mps"])]
+    note = ", ".join(f"{_label(c)} {holds.get(c, 0)}" for c in ctrls if c in true)
+    return ("\nRMSE against the true contact force (the same window; sensor holds, "
+            f"periods: {note}):\n\n" + _md_table(header, rows))
 
 
 def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
@@ -433,6 +452,37 @@ def _figure_links(out: Path, names: Sequence[tuple[str, str]]) -> str:
     return "".join(f"![{alt}]({name})\n\n" for name, alt in names if (out / name).is_file())
 
 
+def safety_nets_markdown(config: Mapping[str, Any], control: Mapping[str, Any] | None) -> str:
+    """The section of report.md that lists the safety nets beyond the paper (differences
+    from the paper's method) and how often each acted in Experiment II."""
+    sup = config.get("safety", {}).get("supervisor", {})
+    gov = config.get("safety", {}).get("governor", True)
+    lines = [
+        "## Differences from the paper: safety nets\n",
+        "The paper's method runs unchanged; these nets sit around it "
+        "(docs/design.md section 13) and act only outside nominal operation:\n",
+        f"- force ceiling (governor, {'on' if gov else 'off'}): near the force limit the "
+        "setpoint may not move further into the surface;",
+        "- speed envelope and training-range checks: thresholds from each model's own "
+        "training envelope (model.json), never from test lines;",
+        f"- chatter detection (response `{sup.get('chatter_response', 'detect')}`; "
+        "`detect` = report only, the paper's method);",
+        f"- sensor tare over the first {sup.get('tare_s', 0.1)} s of each approach, "
+        "bias detection on lift-off, and re-approach after a lift-off.\n"]
+    nets = (control or {}).get("safety_nets")
+    if nets:
+        lines += ["| controller | episodes | governor periods | beyond speed envelope "
+                  "periods | chatter periods (held at 0) | episodes with lift-off / "
+                  "bias / tare applied |", "|---|---|---|---|---|---|"]
+        for c, n in nets.items():
+            lines.append(
+                f"| {_label(c)} | {n.get('episodes', 0)} | {n.get('governor_steps', 0)} | "
+                f"{n.get('speed_beyond_steps', 0)} | {n.get('chatter_steps', 0)} "
+                f"({n.get('chatter_fallback_steps', 0)}) | {n.get('episodes_lift_off', 0)} / "
+                f"{n.get('episodes_force_bias', 0)} / {n.get('episodes_tare_applied', 0)} |")
+    return "\n".join(lines) + "\n"
+
+
 def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None,
                  control: Mapping[str, Any] | None, timing_s: Mapping[str, float],
                  config: Mapping[str, Any], extra_sections: Sequence[str] | None = None) -> None:
@@ -471,6 +521,7 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
                                             "control RMSE vs speed"),
                                            (f"fig_force_tracking_{TRACE_SPEED_MPS:.2f}.png",
                                             "force tracking at 0.20 m/s")]))
+    parts.append(safety_nets_markdown(config, control))
     parts.append("## Wall time per stage\n\n" + _timing_table(timing_s))
     parts += [section.rstrip("\n") + "\n" for section in (extra_sections or [])]
     config_json = json.dumps(config, indent=2, allow_nan=False)
