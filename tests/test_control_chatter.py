@@ -106,3 +106,38 @@ def test_closed_loop_limit_cycle_is_flagged_and_a_clean_episode_is_not():
     # the response holds the residual at 0: the cycle stops, the detector re-arms
     assert cut["chatter_fallback_steps"] > 0 and cut["chatter_steps"] < seen["chatter_steps"] / 5
     assert cut["force_hf_rms_n"] < seen["force_hf_rms_n"] / 3
+
+
+def test_the_safety_nets_add_no_allocation_to_the_control_period():
+    """ForceTrackingController.step in contact with the supervisor, the chatter detector,
+    the force ceiling and the surface checks: no growth over 1000 periods."""
+    import tracemalloc
+
+    from vaicam.control.force_controller import ForceTrackingController
+
+    cfg = from_dict({"safety": {"supervisor": {"chatter_response": "fallback"}}})
+    ext = ExternalResidual(DMA)
+    ctrl = ForceTrackingController(cfg, ext, DMA)
+    ctrl.reset(0.12)
+    for k in range(100):                               # the tare, in free space
+        ctrl.step(0.12, 0.0, 0.0, 1e-3 * (k % 7), 12.0)
+    for k in range(200):                               # contact
+        ctrl.step(0.115, 0.0, 0.1, 12.0 + 1e-3 * (k % 11), 12.0)
+    assert ctrl.in_contact_mode
+
+    def run(a, b):
+        for k in range(a, b):
+            ext.value = 1e-3 if k % 2 else -1e-3      # chatter: detector and fallback busy
+            ctrl.step(0.115, 0.0, 0.1, 12.0 + 1.5 * (-1) ** k + 1e-3 * (k % 11), 12.0)
+
+    run(0, 500)
+    tracemalloc.start()
+    try:
+        run(500, 1000)
+        first, _ = tracemalloc.get_traced_memory()
+        run(1000, 2000)
+        second, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert ctrl.supervisor.chatter.chatter_steps > 0
+    assert second - first < 4096     # one object per period would be >= 24 kB

@@ -184,8 +184,10 @@ class SupervisorConfig:
     chatter_window_s: float = _f(0.02, lo=0.001, hi=10.0,
                                  doc="[s] time constant of the two chatter EWMAs")
     chatter_hold_s: float = _f(0.5, lo=0.0, hi=100.0,
-                               doc="[s] after a chatter detection the residual stays 0 this long "
-                                   "(hysteresis: the cycle must not restart at once)")
+                               doc="[s] after a chatter detection the residual stays 0 this long, "
+                                   "doubled at each new detection in the same contact (up to "
+                                   "8x; hysteresis: the cycle restarts within tens of ms of "
+                                   "trusting the model again)")
     tare_s: float = _f(0.1, lo=0.0, hi=10.0,
                        doc="[s] the F/T bias is the mean reading over the first tare_s of "
                            "each approach (free space, as on real robots); 0 = no tare")

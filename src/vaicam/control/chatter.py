@@ -20,8 +20,13 @@ Two exponentially weighted moving averages with time constant ``chatter_window_s
 The loop chatters when both exceed their thresholds (``chatter_force_rms_n``,
 ``chatter_flips_per_s``): the force oscillates at a frequency no reference has,
 and the residual is what oscillates. The supervisor's response
-(``chatter_response``): fall back to the DFC for ``chatter_hold_s`` (hysteresis),
-or only report. Hot path: a few float operations per period, no allocation.
+(``chatter_response``): fall back to the DFC for ``chatter_hold_s``, doubled at
+each new detection in the same contact (hysteresis: the cycle restarts within
+tens of ms once the model is trusted again), or only report. On the fallback the
+DFC setpoint absorbs the cycle's centre (``r_mean_m``, the residual's EWMA), not
+the residual of the last period: that one is a random point of the swing, and
+absorbing it leaves a force offset the DFC needs its 0.29 s to unwind (measured:
+worse than no response). Hot path: a few float operations per period, no allocation.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ class ChatterDetector:
         self._dr = 0.0             # last non-zero residual increment
         self._hf = 0.0             # EWMA of the squared second difference / 6
         self._flip = 0.0           # EWMA of the flip indicator
+        self.r_mean_m = 0.0        # EWMA of the residual: the centre of a limit cycle
         self.active = False
         self.chatter_steps = 0
         self.force_hf_rms_n = 0.0
@@ -67,6 +73,7 @@ class ChatterDetector:
         self._f1 = self._f2 = self._r1 = math.nan
         self._dr = 0.0
         self._hf = self._flip = 0.0
+        self.r_mean_m = 0.0
         self.active = False
 
     def update(self, f_n: float, r_m: float) -> bool:
@@ -85,6 +92,7 @@ class ChatterDetector:
                     flip = 1.0
                 self._dr = dr
         self._r1 = r_m
+        self.r_mean_m += a * (r_m - self.r_mean_m)
         self._flip += a * (flip - self._flip)
         hf = self._hf
         self.force_hf_rms_n = math.sqrt(hf)

@@ -192,9 +192,12 @@ class ForceTrackingController:
                 if self.residual != 0.0:
                     # Bumpless transfer: the DFC setpoint absorbs the residual applied last
                     # period, so dropping the residual does not step the command (a 3 mm
-                    # step is ~5 N, enough to lift the tip off at high speed).
-                    self.dfc.z_ref_m += self.residual
-                    x_f += self.residual
+                    # step is ~5 N, enough to lift the tip off at high speed). Out of a
+                    # limit cycle it absorbs the cycle's centre (vaicam.control.chatter).
+                    r_abs = (sup.chatter.r_mean_m if sup.untrusted_by == "model_chatter"
+                             else self.residual)
+                    self.dfc.z_ref_m += r_abs
+                    x_f += r_abs
                 r = 0.0
                 self.fallback = True
                 self.fallback_steps += 1

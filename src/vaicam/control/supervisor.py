@@ -51,8 +51,9 @@ Model trust (:meth:`Supervisor.check_model`), for ORACLE/VAICAM in contact:
                       the training targets (a change the model was never shown);
 ``model_chatter``     a limit cycle of the residual loop
                       (:class:`~vaicam.control.chatter.ChatterDetector`); with
-                      ``chatter_response = "fallback"`` the residual stays 0 for
-                      ``chatter_hold_s``.
+                      ``chatter_response = "fallback"`` the residual stays 0 while
+                      it lasts and ``chatter_hold_s`` after (doubled at each new
+                      detection in the same contact, up to 8x).
 
 Any of them makes the residual 0 (plain DFC) and keeps it there until the model
 has been trustworthy for ``trust_hold_s`` (hysteresis). The controller drops the
@@ -249,6 +250,7 @@ class Supervisor:
         self._ood_run = 0            # consecutive periods with an input beyond its range
         self._speed_run = 0          # consecutive periods beyond the speed envelope
         self._chatter_until = -1     # model untrusted (chatter) until this period
+        self._chatter_events = 0     # chatter detections in this contact (hold doubling)
         self._same = 0
         self._fault_run = 0          # consecutive rejected readings
         self._sensor_kind: str | None = None
@@ -410,12 +412,15 @@ class Supervisor:
         if self.chatter.update(f_z_n, r_m):
             if not was:
                 self.flag("chatter")
-            if self.chatter_fallback:         # renewed while the cycle lasts
-                self._chatter_until = self._k + 1 + self.chatter_hold_steps
+                self._chatter_events += 1
+            if self.chatter_fallback:         # renewed while the cycle lasts, doubled
+                hold = self.chatter_hold_steps << min(self._chatter_events - 1, 3)
+                self._chatter_until = self._k + 1 + hold
 
     def contact_started(self) -> None:
         """A new contact (after an approach): the chatter history starts afresh."""
         self.chatter.restart()
+        self._chatter_events = 0
 
     def contact_lost(self) -> None:
         """Record a loss of contact (the controller re-approaches the surface)."""
