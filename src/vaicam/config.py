@@ -124,8 +124,9 @@ class SupervisorConfig:
     speed_margin: float = _f(0.1, lo=0.0, hi=10.0,
                              doc="speed envelope = (1 + this) x the largest tangential speed "
                                  "of the model's training data; beyond it for speed_confirm_s "
-                                 "the residual goes to 0 (model_speed). 10 %: a commanded "
-                                 "line overshoots its speed by a few percent")
+                                 "the residual goes to 0 (model_speed). 10 %: 4x the "
+                                 "overshoot of the DMA training data over their commanded "
+                                 "0.6 m/s peak (0.615 m/s, paper profile)")
     static_model_speed_mps: float = _f(0.6, lo=0.0, hi=10.0,
                                        doc="[m/s] 'in range' speed of a model that does not "
                                            "take the speed as input (SMA, trained on static "

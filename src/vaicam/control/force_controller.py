@@ -95,7 +95,7 @@ class ForceTrackingController:
         self._tare_min = sup_cfg.tare_min_n
         self._tare_max = sup_cfg.tare_max_n
         self._bias_confirm = max(1, round(sup_cfg.ood_confirm_s / self.dt))
-        self._lift_m = drop if drop > 0 else math.inf
+        self._lift_m = self._drop_m   # lift-off and bias detection: off with the recovery
         self.f_bias_n = 0.0           # F/T bias subtracted from every reading [N] (the tare)
         # VAICAM+ residual bleed (vaicam.control.optimizer_plus): only an optimizer that
         # carries bleed settings enables it; ORACLE / VAICAM (ResidualOptimizer) do not.

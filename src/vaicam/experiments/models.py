@@ -24,14 +24,18 @@ PROTOCOL_OF_LAYOUT = {"sma": "sma", "dma": "dma", "dmap": "dma_surf"}
 
 
 def model_is_complete(model_dir: str | Path, data_dir: str | Path) -> bool:
-    """True when a checkpoint in ``model_dir`` loads and was trained on ``data_dir``.
+    """True when a checkpoint in ``model_dir`` loads, was trained on ``data_dir`` and
+    stores its training envelope (``vaicam.ma.envelope``; a checkpoint of an older
+    vaicam without one is retrained: the same seed gives the same weights, now with
+    the envelope the supervisor's thresholds come from).
 
     Only vaicam's own errors (a missing, incomplete or corrupted model or dataset)
     mean "not complete"; anything else is a bug and propagates.
     """
     try:
         model = load_checkpoint(model_dir)
-        return model.metadata.get("dataset_fingerprint") == dataset_fingerprint(data_dir)
+        return ("envelope" in model.metadata and model.metadata.get("dataset_fingerprint")
+                == dataset_fingerprint(data_dir))
     except VaicamError:
         return False
 
