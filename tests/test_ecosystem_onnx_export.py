@@ -129,10 +129,35 @@ def test_robot_controller_from_onnx(trained):
     np.testing.assert_allclose(a[:, 2], b[:, 2], atol=1e-3)  # ... and ONNX gave its spread
 
 
-def test_latency(trained):
+def test_latency_is_the_median_time_of_one_call_in_microseconds(trained, monkeypatch):
+    """The arithmetic of the measurement (how fast ONNX is, is printed by ``vaicam
+    export``, not asserted): with a clock that advances 7 us per session call and a
+    one-off 1 s stall, the median per-call time is 7 us, on the K candidates asked."""
+    from types import SimpleNamespace
+
+    import vaicam.ma.onnx_runtime as rt
+
     root, _ = trained
-    us = onnx_latency_us(root / "dma.onnx", K=61, n=200)
-    assert 0.0 < us < 1e6
+    clock = {"t": 0.0, "calls": 0}
+    real = rt.open_session
+
+    class Timed:
+        def __init__(self, sess):
+            self.sess = sess
+
+        def get_modelmeta(self):
+            return self.sess.get_modelmeta()
+
+        def run(self, out, feed):
+            clock["calls"] += 1
+            clock["t"] += 7e-6 + (1.0 if clock["calls"] == 250 else 0.0)
+            assert next(iter(feed.values())).shape[0] == 61
+            return self.sess.run(out, feed)
+
+    monkeypatch.setattr(rt, "open_session", lambda *a, **k: Timed(real(*a, **k)))
+    monkeypatch.setattr(rt, "time", SimpleNamespace(perf_counter=lambda: clock["t"]))
+    assert onnx_latency_us(root / "dma.onnx", K=61, n=200) == pytest.approx(7.0)
+    assert clock["calls"] == 200 + 200                 # the warm-up, then 10 blocks of 20
 
 
 def test_cli_export(trained, tmp_path, capsys):

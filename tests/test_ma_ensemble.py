@@ -149,7 +149,25 @@ def test_fast_predictor_is_allocation_free():
     assert peak - base < 16_384
 
 
-def test_time_predict_reports_microseconds():
+def test_time_predict_reports_the_median_call_in_microseconds(monkeypatch):
+    """The arithmetic of the measurement (the speed itself is printed by ``vaicam
+    bench``, not asserted): with a clock that advances 3 us per call and one 1 s stall,
+    the median per-call time is 3 us, with the K candidates asked."""
+    from types import SimpleNamespace
+
+    import vaicam.ma.predictor as P
+
     pred = make_model(SMA, hidden=(16, 16), seed=0).predictor()
-    us = time_predict(pred, 7, n=50)
-    assert 0.0 < us < 1e5
+    clock = {"t": 0.0, "calls": 0}
+    inner = pred.predict_force
+
+    def timed(state, z, mean, spread):
+        clock["calls"] += 1
+        clock["t"] += 3e-6 + (1.0 if clock["calls"] == 60 else 0.0)
+        assert z.shape == (7,)
+        inner(state, z, mean, spread)
+
+    pred.predict_force = timed
+    monkeypatch.setattr(P, "time", SimpleNamespace(perf_counter=lambda: clock["t"]))
+    assert time_predict(pred, 7, n=50) == pytest.approx(3.0)
+    assert clock["calls"] == 50 + 50                   # the warm-up, then 10 blocks of 5
