@@ -116,8 +116,10 @@ def test_spread_term_moves_the_argmin_away_from_uncertain_candidates(search):
 
 def _contact_controller(opt):
     """A controller just in contact at z = 0 whose DFC integrator is off (ki = 0), so
-    that x_f moves only by the bleed."""
-    cfg = from_dict({"dfc": {"ki_mpns": 0.0, "kp_mpn": 0.0}})
+    that x_f moves only by the bleed; the residual is applied in full from contact on
+    (``handover_s = 0``: no hand-in ramp, which tests/test_rollout_faults.py checks)."""
+    cfg = from_dict({"dfc": {"ki_mpns": 0.0, "kp_mpn": 0.0},
+                     "safety": {"supervisor": {"handover_s": 0.0}}})
     ctrl = ForceTrackingController(cfg, opt, DMA)
     ctrl.reset(0.0)
     for i in range(100):           # approach: the free-space tare (safety.supervisor.tare_s)

@@ -171,8 +171,27 @@ def test_wrench_sign_and_external_residual():
     assert ca == cb
     ext = ExternalResidual()
     c, pos = _contact_controller(optimizer=ext)
-    x_f = c.preview_x_f(6.0, 8.0)
     ext.value = 0.002
+    # the supervisor hands the residual in at its rate after contact (w: 0 -> 1 in
+    # safety.supervisor.handover_s): the residual's step is at most rho dt / handover_s
+    step = c.cfg.optimizer.rho_m * c.dt / c.cfg.safety.supervisor.handover_s
+    w_prev = c.force.supervisor.weight           # rising since contact (ext.value was 0)
+    assert 0.0 < w_prev < 1.0
+    r_prev = None
+    k = 0
+    while c.force.supervisor.weight < 1.0:
+        f = 6.0 + 1e-3 * (k % 3)                 # a live sensor's reading (never stale)
+        x_f = c.preview_x_f(f, 8.0)
+        cmd = c.step(t, pos, np.zeros(6), np.array([0, 0, -f, 0, 0, 0]), 8.0, pos[:2])
+        k += 1
+        w = c.force.supervisor.weight
+        assert w > w_prev and cmd.residual_m == pytest.approx(w * 0.002, abs=1e-18)
+        assert cmd.z_cmd_m == x_f + cmd.residual_m
+        if r_prev is not None:
+            assert 0.0 < cmd.residual_m - r_prev <= step + 1e-18
+        r_prev, w_prev = cmd.residual_m, w
+        t += 0.001
+    x_f = c.preview_x_f(6.0, 8.0)
     cmd = c.step(t, pos, np.zeros(6), wa, 8.0, pos[:2])
     assert cmd.x_f_m == x_f  # the preview is exactly the DFC output of the step
     assert cmd.residual_m == 0.002 and cmd.z_cmd_m == x_f + 0.002

@@ -199,8 +199,9 @@ def test_nominal_episode_has_no_violation_no_fault_and_no_fallback():
 
 def test_thresholds_above_the_measured_in_distribution_values_change_nothing():
     """Measure the input statistics and their largest z-score on a nominal episode (the
-    "training distribution"); with the threshold above that maximum the supervised
-    episode is bit-identical, and an input outside it (a 40 N mean force) falls back."""
+    "training distribution"); with the threshold above that maximum (and the residual
+    handed in at once at contact, ``handover_s = 0``) the supervised episode is
+    bit-identical, and an input outside it (a 40 N mean force) falls back."""
     cfg = override(default_config(), "episode", speed_mps=0.0, force_mean_n=12.0,
                    force_amp_n=3.0, force_freq_hz=0.5)
     z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
@@ -222,7 +223,8 @@ def test_thresholds_above_the_measured_in_distribution_values_change_nothing():
     z_sustained = float(np.lib.stride_tricks.sliding_window_view(z, 10).min(axis=1).max())
     assert z_sustained < z.max()              # the contact transient is short
     stats = InputStats(cols[:4] + ("z_cmd_m",), tuple(mean), tuple(std))
-    sup_cfg = {"zscore_max": 1.2 * z_sustained, "zscore_max_v": 1e6, "ood_confirm_s": 0.01}
+    sup_cfg = {"zscore_max": 1.2 * z_sustained, "zscore_max_v": 1e6, "ood_confirm_s": 0.01,
+               "handover_s": 0.0}
     sup = from_dict({"safety": {"supervisor": sup_cfg}}, cfg)
     ok = run(sup, stats)
     assert ok.metrics["fallback_steps"] == 0 and ok.metrics["faults_detected"] == {}
@@ -301,9 +303,12 @@ def test_speed_envelope_from_the_training_speed_and_for_a_static_data_model():
 
 
 def test_beyond_the_speed_envelope_the_residual_is_zero_within_20_ms():
-    cfg = from_dict({"episode": {"controller": "vaicam", "speed_mps": 0.2, "length_m": 0.6,
+    # the static spring model has no one-step dynamics (its realised one-step error is
+    # ~3 N where the command moves): the realised-error check is not what this test is about
+    cfg = from_dict({"episode": {"controller": "vaicam_safe", "speed_mps": 0.2, "length_m": 0.6,
                                  "force_mean_n": 12.0, "force_amp_n": 3.0,
-                                 "force_freq_hz": 0.5}})
+                                 "force_freq_hz": 0.5},
+                     "safety": {"supervisor": {"error_factor": 0.0}}})
     z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
     model = SpringForcePredictor(DMA, k_npm=1700.0, z_surface_m=z_surface, spread_n=0.05)
     model.input_stats = _env_stats(DMA.state_columns, 0.5)
@@ -319,3 +324,69 @@ def test_beyond_the_speed_envelope_the_residual_is_zero_within_20_ms():
     late = beyond[beyond > beyond[0] + 20]
     assert (c["residual_m"][late] == 0.0).all() and c["fallback"][late].all()
     assert m["invariant_violations"] == dict.fromkeys(INVARIANTS, 0)
+
+
+# ------------------------------------------------------------ the realised error
+
+def _judged(sup, e, n):
+    """``n`` periods in which the reading misses the last period's prediction by ``e``."""
+    out = []
+    for _ in range(n):
+        sup.start_period()
+        out.append(_model(sup, f=12.0, f_hat=12.0))
+        sup.expect(12.0 + e)                    # the prediction for the command applied
+    return out
+
+
+def test_the_realised_one_step_error_untrusts_the_model_with_hysteresis():
+    """model_error: the EWMA (20 ms) of |f(k) - f_hat(k | k-1)| against error_factor x the
+    validation split's 99.9 % error quantile (0.5 N here); once above it, the model is
+    trusted again only when the EWMA is below error_reenter x that (0.25 N), then after
+    trust_hold_s, and the weight of its residual rises at dt / handover_s."""
+    cfg = SupervisorConfig(trust_hold_s=0.01, handover_s=0.05)
+    sup = Supervisor(cfg, DT, RHO, _env_stats(DMA.state_columns, 0.5))
+    assert sup.limits["error_n"] == pytest.approx(0.5)
+    assert all(_judged(sup, 0.45, 200))         # just below the limit: trusted
+    assert sup.weight == 1.0 and sup.realised_error_n == pytest.approx(0.45, rel=1e-3)
+    bad = _judged(sup, 0.7, 40)                 # above it: the EWMA crosses 0.5
+    first = bad.index(False)
+    assert 0 < first < 40 and not any(bad[first:])
+    assert sup.faults_detected == {"model_error": 1} and sup.weight == 0.0
+    assert not any(_judged(sup, 0.3, 300))      # below the limit, above 0.25: still out
+    back = _judged(sup, 0.05, 200)              # a good model again
+    k = back.index(True)
+    assert not any(back[:k]) and all(back[k:])
+    assert sup.faults_detected == {"model_error": 1} and sup.weight == 1.0
+    # a period without a prediction (a hold, the approach) is not judged
+    sup.start_period()
+    sup.start_period()
+    assert _model(sup, f=50.0, f_hat=50.0) and sup.max_realised_error_n < 1.0
+
+
+def test_a_biased_model_falls_back_in_the_closed_loop_and_an_unbiased_one_does_not():
+    cfg = from_dict({"episode": {"controller": "vaicam_safe", "speed_mps": 0.0,
+                                 "force_mean_n": 12.0, "force_amp_n": 3.0,
+                                 "force_freq_hz": 0.5}})
+    z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
+
+    class Biased(SpringForcePredictor):
+        bias = 0.0
+
+        def predict_force(self, state, z, mean, spread):
+            super().predict_force(state, z, mean, spread)
+            mean[:len(z)] += self.bias
+
+    out = {}
+    for bias in (0.0, 2.0):
+        model = Biased(DMA, k_npm=1700.0, z_surface_m=z_surface, spread_n=0.05)
+        model.bias = bias
+        model.input_stats = _env_stats(DMA.state_columns, 0.5)
+        out[bias] = _static(cfg, 1.0, optimizer=ResidualOptimizer(cfg.optimizer, model),
+                            layout=DMA)
+    good, biased = out[0.0].metrics, out[2.0]
+    assert good["faults_detected"] == {} and good["fallback_steps"] == 0
+    assert good["max_realised_error_n"] < 0.5
+    assert biased.metrics["faults_detected"] == {"model_error": 1}
+    line = biased.columns["phase"] == 2
+    assert biased.columns["fallback"][line].all()     # out for the rest of the contact
+    assert biased.metrics["invariant_violations"] == dict.fromkeys(INVARIANTS, 0)

@@ -42,18 +42,19 @@ def _uncompiled(names: list[str]) -> dict:
 ALL = D.cases("all")
 #: Uncompiled runs are slow: every registry row (nominal) and every fault kind, and the
 #: features that take their own code paths.
+FAULTED = D.FAULTED_CONTROLLER
 UNCOMPILED = sorted({*(f"{n}/nominal" for n in CONTROLLERS),
-                     *(f"vaicam/fault:{k}" for k in FAULT_KINDS),
+                     *(f"{FAULTED}/fault:{k}" for k in FAULT_KINDS),
                      "vaicam/encoder", "vaicam/pad_mu", "dfc/critical_damping",
                      "vaicam_plus/lookahead", "perfect/horizon", "dfc/exploration",
-                     "oracle/setpoint_beta", "vaicam/chatter_fallback", "plugin/nominal"})
+                     "oracle/setpoint_beta", f"{FAULTED}/chatter_fallback", "plugin/nominal"})
 
 
 def test_the_cases_cover_every_registry_row_and_fault_kind():
     assert {f"{n}/nominal" for n in CONTROLLERS} <= set(ALL)
     assert {f"{n}/faulted" for n in CONTROLLERS} <= set(ALL)
-    assert {f"vaicam/fault:{k}" for k in FAULT_KINDS} == {k for k in ALL if ":" in k
-                                                          and k.startswith("vaicam/fault")}
+    assert {f"{FAULTED}/fault:{k}" for k in FAULT_KINDS} == {
+        k for k in ALL if ":" in k and k.startswith(f"{FAULTED}/fault")}
     assert set(UNCOMPILED) <= set(ALL)
 
 
@@ -83,12 +84,20 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
     # a case that changed nothing would test nothing: the learned controllers act, the
     # faults are seen, the features take their paths
     base = compiled["vaicam/nominal"]["columns"]
-    assert compiled["dfc/nominal"]["columns"] != base
-    for k in ("vaicam/encoder", "vaicam/pad_mu", "vaicam_plus/lookahead",
-              "vaicam/chatter_fallback", *(f"vaicam/fault:{f}" for f in FAULT_KINDS)):
+    safe = compiled[f"{FAULTED}/nominal"]["columns"]
+    assert compiled["dfc/nominal"]["columns"] != base and safe != base
+    for k in ("vaicam/encoder", "vaicam/pad_mu"):
         assert compiled[k]["columns"] != base, k
+    assert compiled["vaicam_plus/lookahead"]["columns"] != compiled["vaicam_plus/nominal"][
+        "columns"]
+    assert compiled["vaicam_plus/supervisor_off"]["columns"] != compiled["vaicam_plus/nominal"][
+        "columns"]
+    for k in (f"{FAULTED}/chatter_fallback", *(f"{FAULTED}/fault:{f}" for f in FAULT_KINDS)):
+        assert compiled[k]["columns"] != safe, k
     assert compiled["dfc/exploration"]["columns"] != compiled["dfc/nominal"]["columns"]
-    assert compiled["vaicam/fault:nan_model"]["metrics"]["fallback_steps"] > 0
+    assert compiled[f"{FAULTED}/fault:nan_model"]["metrics"]["fallback_steps"] > 0
+    assert compiled[f"{FAULTED}/chatter_fallback"]["metrics"]["chatter_fallback_steps"] > 0
+    assert compiled[f"{FAULTED}/nominal"]["metrics"]["faults_detected"].get("model_error")
 
 
 def test_recorded_digests_hold_on_this_cpu(compiled):

@@ -196,7 +196,7 @@ def test_delay_drift_and_out_of_distribution_speed():
 
 
 def test_model_faults_fall_back_bumplessly_and_do_nothing_to_the_dfc():
-    cfg = _cfg("vaicam")
+    cfg = _cfg("vaicam_safe")
     z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
 
     def opt():
@@ -296,3 +296,92 @@ def test_a_sensor_reading_high_is_found_when_the_tip_lifts_and_is_re_tared():
     off = _run(["bias:value=30"], cfg).metrics  # a bias beyond tare_max_n: broken sensor
     assert off["status"] == "sensor_fault_stop" and off["faults_detected"]["tare_out_of_range"]
     assert off["invariant_violations"] == NO_VIOLATION
+
+
+class _FlakySpread(ResidualOptimizer):
+    """Algorithm 1 whose model reports a 10 N spread in six 20-period windows (400
+    periods apart): the supervisor drops the residual in each and hands it back."""
+
+    WINDOWS = tuple(600 + 400 * i for i in range(6))
+
+    def reset(self):
+        super().reset()
+        self.k = 0
+
+    def step(self, state, x_f, f_ref):
+        from vaicam.control.optimizer import OPT_O
+
+        r = super().step(state, x_f, f_ref)
+        if any(w <= self.k < w + 20 for w in self.WINDOWS):
+            self.O[OPT_O.spread] = 10.0
+        self.k += 1
+        return r
+
+
+def _flaky_episode(**supervisor):
+    cfg = from_dict({"episode": {"controller": "vaicam_safe", "speed_mps": 0.2,
+                                 "length_m": 0.7, "force_mean_n": 12.0, "force_amp_n": 3.0,
+                                 "force_freq_hz": 0.5},
+                     "safety": {"supervisor": supervisor}})
+    z_surface = cfg.plant.table_height_m + cfg.plant.tip_radius_m
+    # half the plant's stiffness: the residual sits at +-rho, the largest hand-back step
+    model = SpringForcePredictor(DMA, k_npm=800.0, z_surface_m=z_surface, spread_n=0.05)
+    return cfg, run_episode(cfg, optimizer=_FlakySpread(cfg.optimizer, model), layout=DMA)
+
+
+def test_the_hand_over_is_continuous_both_ways():
+    cfg, res = _flaky_episode()
+    c, m = res.columns, res.metrics
+    sup = cfg.safety.supervisor
+    rho, dt = cfg.optimizer.rho_m, cfg.plant.timestep_s
+    fb = c["fallback"].astype(int)
+    edges = np.flatnonzero(np.diff(fb)) + 1
+    drops, returns = edges[fb[edges] == 1], edges[fb[edges] == 0]
+    assert len(drops) == len(returns) == 6 and m["faults_detected"] == {"model_spread": 6}
+    dz = np.abs(np.diff(c["z_cmd_m"]))
+    f = c["f_z_true_n"]
+    ramp = round(sup.handover_s / dt)
+    for k in (*drops, *returns):
+        # no step either way: the command moves by at most the hand-over's rate (plus the
+        # DFC's own motion), and the true force by at most 0.2 N within 2 ms (the
+        # previous hard hand-back stepped 3 mm and 3.4-4.2 N here)
+        assert dz[k - 1] <= rho * dt / sup.handover_s + 2e-5, (k, dz[k - 1])
+        assert np.max(np.abs(f[k:k + 3] - f[k - 1])) < 0.2, k
+    for k in returns:
+        # the residual is handed back as w r*, w rising by dt / handover_s per period
+        r = c["residual_m"][k:k + ramp + 1]
+        assert abs(r[0]) <= rho * dt / sup.handover_s + 1e-12
+        assert np.all(np.abs(np.diff(r)) <= rho * dt / sup.handover_s + 1e-12)
+        assert abs(r[-1]) == pytest.approx(rho, abs=1e-12)
+    # a drop hands the residual to the DFC's integrator: its reference stays its own
+    for k in drops:
+        assert c["z_ref_m"][k] == c["z_ref_m"][k - 1] and abs(c["residual_m"][k - 1]) > 0.0
+
+
+def test_after_a_drop_the_command_converges_to_the_dfcs_own_with_the_dfcs_time_constant():
+    """The residual handed to the DFC at a drop is the DFC's state from then on: the
+    supervised controller's command converges to that of the DFC alone (same line, same
+    noise), the difference decaying with the DFC loop's time constant 1 / (K_d,z K_I)."""
+    def cfg(name):
+        return from_dict({"episode": {"controller": name, "speed_mps": 0.2, "length_m": 0.7,
+                                      "force_mean_n": 12.0, "force_amp_n": 3.0,
+                                      "force_freq_hz": 0.5}})
+
+    c = cfg("vaicam_safe")
+    z_surface = c.plant.table_height_m + c.plant.tip_radius_m
+    model = SpringForcePredictor(DMA, k_npm=800.0, z_surface_m=z_surface, spread_n=0.05)
+    # untrusted for the first second of the line, trusted for ~0.15 s, then dropped
+    safe = run_episode(c, optimizer=ResidualOptimizer(c.optimizer, model), layout=DMA,
+                       faults=["nan_model:start=0.0,duration=1.0",
+                               "nan_model:start=1.25,duration=2.0"]).columns
+    dfc = run_episode(cfg("dfc")).columns
+    fb = safe["fallback"].astype(int)
+    k0 = (np.flatnonzero(np.diff(fb)) + 1)[2]           # the second drop
+    assert fb[k0] and abs(safe["residual_m"][k0 - 1]) > 0.0
+    d = safe["z_cmd_m"] - dfc["z_cmd_m"]
+    tau = 1.0 / (c.impedance.k_trans_npm * c.dfc.ki_mpns)
+    n = round(tau / c.plant.timestep_s)
+    assert abs(d[k0]) > 1e-3                               # the residual it took: mm
+    assert abs(d[k0] - d[k0 - 1]) < 1e-4                   # no step at the drop
+    assert abs(d[k0 + n] / d[k0]) == pytest.approx(math.exp(-1.0), abs=0.05)
+    assert abs(d[k0 + 3 * n] / d[k0]) < 0.07

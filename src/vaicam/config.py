@@ -215,6 +215,23 @@ class SupervisorConfig:
                              doc="[s] the model is trusted again only after this long without "
                                  "a trust violation (hysteresis; a third of the DFC's 0.29 s "
                                  "time constant)")
+    handover_s: float = _f(0.1, lo=0.0, hi=10.0,
+                           doc="[s] the hand-back ramp: once trusted, the residual's weight "
+                               "w rises from 0 to 1 in this time (the applied residual is "
+                               "w r*, its hand-over step at most rho dt / handover_s per "
+                               "period: 0.03 mm, ~0.05 N at the 1.6 N/mm one-step slope, "
+                               "the F/T noise); 0 = at once")
+    error_factor: float = _f(1.0, lo=0.0, hi=1e6,
+                             doc="model_error: the model is untrusted while the EWMA of its "
+                                 "realised one-step error |f(k) - f_hat(k | k-1)| (the "
+                                 "prediction made for the command applied) exceeds this x "
+                                 "the 99.9 % quantile of its one-step error on its "
+                                 "validation split (model.json envelope); 0 = off")
+    error_window_s: float = _f(0.02, lo=0.001, hi=10.0,
+                               doc="[s] time constant of the realised error's EWMA")
+    error_reenter: float = _f(0.5, lo=0.0, hi=1.0,
+                              doc="hysteresis of model_error: once above its limit, the "
+                                  "realised error must fall below this x the limit")
     chatter_response: str = _f("detect", choices=("fallback", "detect", "off"),
                                doc="on a detected limit cycle of the residual: 'detect' = "
                                    "report only (default: the paper's method unchanged; the "

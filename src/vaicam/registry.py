@@ -8,6 +8,14 @@ loop hooks) is :mod:`vaicam.control.builders`, dispatched on :attr:`ControllerIn
 adding a controller of an existing kind (say, the residual optimizer on a new
 state layout) is one row here.
 
+Supervision. The paper's ORACLE and VAICAM have no supervisor: their rows run
+without it (``supervised=False``, applied by the simulated episode as
+``safety.supervisor.enabled``); ``oracle_safe`` and ``vaicam_safe`` are the same
+controllers with it (``supervised=True``). Every other row, and every plug-in,
+follows the configuration (on by default). The robot-side controller
+(:class:`~vaicam.control.robot.VaicamRobotController`) and the Gymnasium environment
+take the configuration as given: the supervisor stays on there.
+
 Kinds:
 
 ``dfc``            impedance + PI force loop on the z setpoint, no residual (the row's
@@ -65,7 +73,8 @@ DFC_GAIN_SECTIONS = ("dfc", "dfc_tuned")
 
 @dataclass(frozen=True)
 class ControllerInfo:
-    """One controller: its name, what it is, and the model layout it needs (if any)."""
+    """One controller: its name, what it is, the model layout it needs (if any) and
+    whether it runs with the safety supervisor (``supervised``)."""
 
     name: str
     summary: str
@@ -73,6 +82,10 @@ class ControllerInfo:
     layout: str | None = None  # state layout of the model it needs; None = model-free
     dfc_gains: str = "dfc"     # config section of the DFC's PI gains (kp_mpn, ki_mpns)
     label: str = ""            # name in tables and plots ("" = the report's own label)
+    #: whether its episodes run with the safety supervisor (``safety.supervisor.enabled``):
+    #: False = the paper's form (ORACLE and VAICAM have none in the paper), True = on,
+    #: None = as the configuration says (the default: on)
+    supervised: bool | None = None
     #: kind ``plugin``: the policy class, and the sha256 of its source file
     factory: Any = field(default=None, compare=False, repr=False)
     fingerprint: str = ""
@@ -116,10 +129,14 @@ CONTROLLERS: dict[str, ControllerInfo] = {c.name: c for c in (
                    "the paper's gains)"),
     ControllerInfo("dfc_tuned", "the same DFC with PI gains from 'vaicam tune-dfc' on the "
                    "DMA training plans (cfg.dfc_tuned)", dfc_gains="dfc_tuned"),
-    ControllerInfo("oracle", "DFC + residual optimizer on an SMA model (static data)",
-                   "residual", "sma"),
-    ControllerInfo("vaicam", "DFC + residual optimizer on a DMA model (moving data)",
-                   "residual", "dma"),
+    ControllerInfo("oracle", "DFC + residual optimizer on an SMA model (static data), as in "
+                   "the paper: no supervisor", "residual", "sma", supervised=False),
+    ControllerInfo("vaicam", "DFC + residual optimizer on a DMA model (moving data), as in "
+                   "the paper: no supervisor", "residual", "dma", supervised=False),
+    ControllerInfo("oracle_safe", "ORACLE with the safety supervisor (model trust, the "
+                   "continuous hand-over to its DFC)", "residual", "sma", supervised=True),
+    ControllerInfo("vaicam_safe", "VAICAM with the safety supervisor (model trust, the "
+                   "continuous hand-over to its DFC)", "residual", "dma", supervised=True),
     ControllerInfo("vaicam_plus", "VAICAM + the additions of cfg.optimizer_plus "
                    "(residual bleed)", "residual_plus", "dma"),
     ControllerInfo("vaicam_p", "VAICAM on a DMA-P model (tangential position in the state)",

@@ -19,13 +19,14 @@ from vaicam.version import __version__
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from vaicam.config import to_dict
-    from vaicam.control.builders import make_residual_controller
+    from vaicam.control.builders import make_residual_controller, supervised_config
     from vaicam.data.episodes import write_episode
     from vaicam.experiments.plots import plot_episode
     from vaicam.io import atomic_write_json, ensure_writable_dir
     from vaicam.rollout.episode import run_episode
 
-    cfg = resolve_config(args)
+    # the supervision the controller's row asks for (config.json records what ran)
+    cfg = supervised_config(resolve_config(args))
     optimizer, layout = make_residual_controller(cfg, args.model)   # before the folder
     out = ensure_writable_dir(args.out)
     res = run_episode(cfg, optimizer=optimizer, layout=layout, progress=not args.no_progress,

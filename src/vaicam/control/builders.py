@@ -26,7 +26,19 @@ from vaicam.ma.layouts import StateLayout
 from vaicam.registry import MODEL_FREE, controller_info
 
 __all__ = ["MODEL_FREE", "loop_extensions", "make_perfect_controller",
-           "make_residual_controller"]
+           "make_residual_controller", "supervised_config"]
+
+
+def supervised_config(cfg: VaicamConfig) -> VaicamConfig:
+    """``cfg`` with ``safety.supervisor.enabled`` as ``cfg.episode.controller``'s registry
+    row says (``supervised``: False for the paper's ORACLE and VAICAM, True for
+    ``oracle_safe`` / ``vaicam_safe``); unchanged for a row that follows the config."""
+    from vaicam.config import override
+
+    want = controller_info(cfg.episode.controller).supervised
+    if want is None or cfg.safety.supervisor.enabled == want:
+        return cfg
+    return override(cfg, {"safety": {"supervisor": {"enabled": want}}})
 
 
 def make_perfect_controller(cfg: VaicamConfig):

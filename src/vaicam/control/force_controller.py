@@ -70,8 +70,10 @@ from vaicam.control.supervisor import (
     check_model,
     contact_started,
     detect,
+    expect,
     input_stats_of,
     observe,
+    period_start,
     shift_reading,
 )
 from vaicam.jit import law, slots
@@ -93,6 +95,7 @@ FLAG_GOVERNOR = 4  # optimizer.set_previous(s[FC_S.gov_r], s[FC_S.gov_x])
 FC_P = slots("FC_P", f"dt thr approach_speed confirm drop lost tare_steps tare_min tare_max "
                      f"bias_confirm lift explore has_opt n_state z_slot zd_slot v_slot y_slot "
                      f"dzp_slot dfp_slot increment history bleed_gain bleed_min bleed_max "
+
                      f"dfc:{DFC_P.N} gov:{GOV_P.N} sup:{SUP_P.N}")
 FC_S = slots("FC_S", f"mode z_cmd x_f residual spread fallback hold recovering "
                      f"contact_recoveries z_contact above measurement_faults hold_steps "
@@ -268,6 +271,7 @@ def fc_head(p, s, z, zd, v, f, f_ref, y, explore, state):
     ``state``, and it returns ``FC_MODEL``; :func:`fc_model` finishes the step with the
     optimizer's answer."""
     sp, ss = _sup(p, s)
+    period_start(ss)
     s[FC_S.z_prev] = s[FC_S.z_cmd]
     f = f - s[FC_S.f_bias]                    # the tare (NaN stays NaN)
     s[FC_S.f_cur] = f
@@ -301,6 +305,46 @@ def fc_head(p, s, z, zd, v, f, f_ref, y, explore, state):
     return FC_DONE
 
 
+@law(inline=True)
+def hand_to_dfc(p, s, a):
+    """A drop of the residual: the DFC's integrator takes the residual ``a`` applied last
+    period (``x_f = z_ref - (kp dh + integral)``: the integral falls by ``a``), so the
+    command does not step; what its anti-windup clamp cannot take goes into ``z_ref``.
+    The DFC's reference stays its own; the absorbed part is the DFC's state from now
+    on, which its loop keeps where the force needs it and removes, with the loop's time
+    constant, where it does not (docs/design.md section 13.2)."""
+    ds = s[FC_S.dfc:FC_S.dfc + DFC_S.N]
+    lim = p[FC_P.dfc + DFC_P.limit]
+    old = ds[DFC_S.integral_m]
+    i = old - a
+    if i > lim:
+        i = lim
+    elif i < -lim:
+        i = -lim
+    ds[DFC_S.integral_m] = i
+    ds[DFC_S.z_ref_m] += a + i - old          # 0 unless the clamp bound
+
+
+@law(inline=True)
+def prediction_for(u, r, f_hat, f_hat0):
+    """The model's prediction [N] for the command ``x_f + u`` from its predictions at
+    ``x_f + r`` (the optimizer's choice, ``f_hat``) and at ``x_f`` (``f_hat0``), linear
+    between them (the model is close to affine in its action); NaN outside them or
+    where a prediction is missing (a residual source that predicts nothing: a plug-in)."""
+    if f_hat0 != f_hat0:
+        return math.nan
+    if r == 0.0:
+        return f_hat if u == 0.0 else math.nan
+    if u == 0.0:
+        return f_hat0
+    t = u / r
+    if abs(t - 1.0) < 1e-6:
+        return f_hat
+    if t < 0.0 or t > 1.0:
+        return math.nan
+    return f_hat0 + t * (f_hat - f_hat0)
+
+
 @law
 def fc_finish(p, s, f, x_f, r):
     """The end of the step in force control: the contact step count, the force ceiling,
@@ -329,32 +373,38 @@ def fc_finish(p, s, f, x_f, r):
 
 
 @law
-def fc_model(p, s, z, zd, v, y, r, ok, spread, f_hat):
+def fc_model(p, s, z, zd, v, y, r, ok, spread, f_hat, f_hat0):
     """The rest of the step after the optimizer (its ``r``, ``last_ok``,
-    ``last_spread_n``, ``last_f_hat_n``): the supervisor's trust check, the bumpless
-    fallback (the chatter's centre after a chatter), VAICAM+'s bleed, the logged spread,
-    :func:`fc_finish`; returns the ``FLAG_*`` of the optimizer calls the caller makes."""
+    ``last_spread_n``, ``last_f_hat_n`` and its prediction at ``r = 0``, ``f_hat0``, NaN
+    where it has none): the supervisor's trust check, the hand-over (the bumpless drop,
+    the absorbed residual, the chatter's centre after a chatter; the weight ``w`` of the
+    residual on the way back), VAICAM+'s bleed, the logged spread, :func:`fc_finish`,
+    the prediction for the command applied (the next period's realised error); returns
+    the ``FLAG_*`` of the optimizer calls the caller makes."""
     sp, ss = _sup(p, s)
     x_f = s[FC_S.x_fp]
     f = s[FC_S.f_cur]
     flags = 0
+    r_opt = r
     if not check_model(sp, ss, ok, r, spread, f_hat, z, zd, v, f, x_f, y):
         if s[FC_S.residual] != 0.0:
-            # Bumpless transfer: the DFC setpoint absorbs the residual applied last
+            # Bumpless transfer: the DFC's integrator takes the residual applied last
             # period, so dropping the residual does not step the command (a 3 mm step is
             # ~5 N, enough to lift the tip off at high speed). Out of a limit cycle it
-            # absorbs the cycle's centre (vaicam.control.chatter).
+            # takes the cycle's centre (vaicam.control.chatter).
             if ss[SUP_S.untrusted_by] == M_CHATTER + 1.0:
                 r_abs = ss[SUP_S.chatter + CH_S.r_mean_m]
             else:
                 r_abs = s[FC_S.residual]
-            s[FC_S.dfc + DFC_S.z_ref_m] += r_abs
+            hand_to_dfc(p, s, r_abs)
             x_f += r_abs
         r = 0.0
         s[FC_S.fallback] = 1.0
         s[FC_S.fallback_steps] += 1.0
         s[FC_S.opt_x] = x_f
         flags = FLAG_FALLBACK
+    elif ss[SUP_S.w] < 1.0:
+        r = ss[SUP_S.w] * r                 # the hand-back ramp: w r*
     elif p[FC_P.bleed_gain] > 0.0 and r != 0.0 and abs(r) >= p[FC_P.bleed_min]:
         # VAICAM+: move b = gain * r of the trusted residual into the DFC setpoint;
         # bumpless (x_f + r unchanged), |r - b| <= |r|, the total within +-bleed_max.
@@ -373,7 +423,10 @@ def fc_model(p, s, z, zd, v, y, r, ok, spread, f_hat):
             x_f = x_f + b
             r = r - b
     s[FC_S.spread] = spread if math.isfinite(spread) else 0.0
-    return flags | fc_finish(p, s, f, x_f, r)
+    flags |= fc_finish(p, s, f, x_f, r)
+    if ok:
+        expect(ss, prediction_for(s[FC_S.z_cmd] - s[FC_S.x_fp], r_opt, f_hat, f_hat0))
+    return flags
 
 
 @law(inline=True)
@@ -599,7 +652,8 @@ def run_optimizer(opt, p, s, state, z, zd, v, y, f_ref) -> None:
         opt.predictor.reference_m = float(s[FC_S.ref_m])
     r = opt.step(state, float(s[FC_S.x_fp]), f_ref)
     flags = fc_model(p, s, z, zd, v, y, float(r), bool(opt.last_ok),
-                     float(opt.last_spread_n), float(opt.last_f_hat_n))
+                     float(opt.last_spread_n), float(opt.last_f_hat_n),
+                     float(getattr(opt, "last_f_hat0_n", math.nan)))
     if flags & FLAG_FALLBACK:
         opt.set_previous(0.0, float(s[FC_S.opt_x]))
     if flags & FLAG_BLEED:

@@ -83,6 +83,7 @@ KINK_REL_SLOPE_CHANGE = 0.25
 OPT_O = slots("OPT_O", "n c0 rho alpha beta cell setpoint dense max_refine warm n_coarse "
                        "lam terms r_prev i_prev x_c_prev has_prev ok cost f_hat spread z_cmd "
                        "n_evals n_calls b_i b_cost b_mean b_spread sid npass x_f f_ref kink r "
+                       "f_hat0 "
                        "n_ev n_cand grid")
 I_COARSE, I_STAMP, I_EV, I_CAND = range(4)
 
@@ -143,6 +144,7 @@ def _fallback(O, x_f):
     O[OPT_O.ok] = 0.0
     O[OPT_O.cost] = math.nan
     O[OPT_O.f_hat] = math.nan
+    O[OPT_O.f_hat0] = math.nan
     O[OPT_O.spread] = math.nan
     O[OPT_O.z_cmd] = x_f
     O[OPT_O.r] = 0.0
@@ -177,6 +179,7 @@ def opt_begin(O, I, z, x_f, f_ref):
     n = int(O[OPT_O.n])
     O[OPT_O.n_evals] = 0.0
     O[OPT_O.n_calls] = 0.0
+    O[OPT_O.f_hat0] = math.nan
     if not (math.isfinite(x_f) and math.isfinite(f_ref)):
         return _fallback(O, x_f)
     if O[OPT_O.setpoint] != 0.0:
@@ -256,6 +259,7 @@ def opt_eval(O, I, mean, spread, herr, aerr):
     kink = O[OPT_O.kink]
     beta = O[OPT_O.beta]
     lam = O[OPT_O.lam]
+    c0 = int(O[OPT_O.c0])
     custom = O[OPT_O.terms] != 0.0
     b_cost = O[OPT_O.b_cost]
     b_i = O[OPT_O.b_i]
@@ -274,6 +278,8 @@ def opt_eval(O, I, mean, spread, herr, aerr):
         if lam != 0.0:
             cost += lam * spread[j]
         O[hv + n + i] = cost
+        if i == c0:                          # r = 0 (always a candidate of the first pass)
+            O[OPT_O.f_hat0] = mean[j]
         total += cost
         if cost < b_cost or (cost == b_cost and i < b_i):
             b_cost = cost
@@ -575,6 +581,8 @@ class ResidualOptimizer:
     last_ok = _opt_property("ok", bool)
     last_cost = _opt_property("cost")
     last_f_hat_n = _opt_property("f_hat")
+    #: Predicted next-step force at ``r = 0`` (the DFC setpoint) [N], NaN on fallback.
+    last_f_hat0_n = _opt_property("f_hat0")
     last_spread_n = _opt_property("spread")
     last_z_cmd_m = _opt_property("z_cmd")
     n_evals = _opt_property("n_evals", int)

@@ -105,7 +105,7 @@ __all__ = ["FAULT_KINDS", "INVARIANTS", "InputStats", "MODEL_FAULTS", "SAFE_STAT
 
 SENSOR_FAULTS = ("force_nonfinite", "state_nonfinite", "force_stale", "force_jump")
 MODEL_FAULTS = ("model_nonfinite", "residual_range", "model_speed", "model_ood",
-                "model_spread", "model_implausible", "model_chatter")
+                "model_spread", "model_implausible", "model_chatter", "model_error")
 INVARIANTS = ("nonfinite_command", "torque_limit", "torque_rate", "residual_bound",
               "force_limit", "workspace")
 #: Episode statuses that are a defined end state (completed, or stopped safely).
@@ -121,7 +121,7 @@ K = {name: np.int64(i) for i, name in enumerate(FAULT_KINDS)}
 K_TIMEOUT, K_CONTACT_LOST, K_MODEL = K["sensor_timeout"], K["contact_lost"], K["model_nonfinite"]
 K_CHATTER, K_TARE_APPLIED, K_TARE_OUT = K["chatter"], K["tare_applied"], K["tare_out_of_range"]
 K_FORCE_BIAS, K_LIFT_OFF = K["force_bias"], K["lift_off"]
-M_NONFINITE, M_RANGE, M_SPEED, M_OOD, M_SPREAD, M_IMPLAUSIBLE, M_CHATTER = range(7)
+M_NONFINITE, M_RANGE, M_SPEED, M_OOD, M_SPREAD, M_IMPLAUSIBLE, M_CHATTER, M_ERROR = range(8)
 N_KINDS = len(FAULT_KINDS)
 #: Where each model input column is found among the values the trust check sees:
 #: (z, zdot, v, f_z, x_f, y, dz_cmd, dz_cmd_prev, df_prev); the action column (the
@@ -135,13 +135,15 @@ ZTAB_MAX = 9
 
 SUP_P = slots("SUP_P", f"enabled contact_n rho jump stale_steps timeout_steps hold_steps "
                        f"ood_confirm speed_confirm chatter_hold chatter_fallback chatter_on "
-                       f"speed_max spread_max implausible n_checks checks:{3 * ZTAB_MAX} "
+                       f"speed_max spread_max implausible w_step err_limit err_reenter "
+                       f"err_gain n_checks checks:{3 * ZTAB_MAX} "
                        f"chatter:{CH_P.N}")
 SUP_S = slots("SUP_S", f"k k_good hold trusted stop f_safe f_limit z_safe f_prev f_prev_finite "
                        f"same fault_run sensor_kind model_kind untrusted_by clear ood_run "
                        f"speed_run speed_steps last_ood max_ood max_spread max_pred max_force_step "
                        f"max_speed chatter_until chatter_events chatter_fallback_steps "
-                       f"hist_on h_dz_prev h_df_prev h_z_prev h_dz seq detected:{N_KINDS} "
+                       f"hist_on h_dz_prev h_df_prev h_z_prev h_dz w f_pred f_pred_last "
+                       f"err_ewma err_bad max_err seq detected:{N_KINDS} "
                        f"order:{N_KINDS} chatter:{CH_S.N}")
 
 
@@ -291,7 +293,45 @@ def trust_violation(p, s, r, spread, f_hat, z, zd, v, f, x_f, y):
     if s[SUP_S.k] < s[SUP_S.chatter_until]:
         s[SUP_S.chatter_fallback_steps] += 1.0
         return M_CHATTER
+    if s[SUP_S.err_bad] != 0.0:
+        return M_ERROR
     return -1
+
+
+@law(inline=True)
+def period_start(s):
+    """A new period: the prediction made last period for this period's reading becomes
+    the one to judge (``f_pred_last``); a period that makes none leaves NaN (a hold, the
+    approach: the next period is not judged)."""
+    s[SUP_S.f_pred_last] = s[SUP_S.f_pred]
+    s[SUP_S.f_pred] = math.nan
+
+
+@law(inline=True)
+def expect(s, f_pred):
+    """The model's prediction [N] of the next reading for the command applied this
+    period (NaN: none); the next period's :func:`realised_error` judges it."""
+    s[SUP_S.f_pred] = f_pred
+
+
+@law(inline=True)
+def realised_error(p, s, f):
+    """What the model has shown: the EWMA of ``|f(k) - f_hat(k | k-1)|``, the reading
+    against the prediction made last period for the command that was applied, with
+    hysteresis: it fails from above ``err_limit`` until it is below ``err_reenter``."""
+    fp = s[SUP_S.f_pred_last]
+    if fp != fp or not math.isfinite(p[SUP_P.err_limit]):
+        return
+    e = abs(f - fp)
+    if e > s[SUP_S.max_err]:
+        s[SUP_S.max_err] = e
+    m = s[SUP_S.err_ewma] + p[SUP_P.err_gain] * (e - s[SUP_S.err_ewma])
+    s[SUP_S.err_ewma] = m
+    if s[SUP_S.err_bad] != 0.0:
+        if m < p[SUP_P.err_reenter]:
+            s[SUP_S.err_bad] = 0.0
+    elif m > p[SUP_P.err_limit]:
+        s[SUP_S.err_bad] = 1.0
 
 
 @law
@@ -300,6 +340,7 @@ def check_model(p, s, ok, r, spread, f_hat, z, zd, v, f, x_f, y):
     optimizer's ``last_ok``; ``y``: the tip's position along the path)."""
     if s[SUP_S.hist_on] != 0.0:        # Markov layouts: the candidate's increment
         s[SUP_S.h_dz] = x_f + r - s[SUP_S.h_z_prev]
+    realised_error(p, s, f)
     kind = M_NONFINITE
     if ok:
         kind = trust_violation(p, s, r, spread, f_hat, z, zd, v, f, x_f, y)
@@ -310,13 +351,19 @@ def check_model(p, s, ok, r, spread, f_hat, z, zd, v, f, x_f, y):
         s[SUP_S.clear] = 0.0
         s[SUP_S.trusted] = 0.0
         s[SUP_S.untrusted_by] = kind + 1.0
+        s[SUP_S.w] = 0.0
         return False
     s[SUP_S.model_kind] = 0.0
     if s[SUP_S.trusted] == 0.0:
         s[SUP_S.clear] += 1.0
         if s[SUP_S.clear] >= p[SUP_P.hold_steps]:
             s[SUP_S.trusted] = 1.0
-    return s[SUP_S.trusted] != 0.0
+    if s[SUP_S.trusted] == 0.0:
+        return False
+    # trusted: the weight of the residual rises at its bounded rate (the hand-back ramp)
+    w = s[SUP_S.w] + p[SUP_P.w_step]
+    s[SUP_S.w] = 1.0 if w > 1.0 else w
+    return True
 
 
 @law
@@ -344,6 +391,10 @@ def contact_started(s):
     """A new contact (after an approach): the chatter history starts afresh."""
     chatter_restart(s[SUP_S.chatter:SUP_S.chatter + CH_S.N])
     s[SUP_S.chatter_events] = 0.0
+    s[SUP_S.w] = 0.0                  # the residual is handed in at its rate
+    s[SUP_S.err_ewma] = 0.0
+    s[SUP_S.err_bad] = 0.0
+    s[SUP_S.f_pred] = math.nan
 
 
 @law
@@ -356,6 +407,8 @@ def supervisor_reset(s):
     s[SUP_S.f_prev] = math.nan
     s[SUP_S.f_prev_finite] = -math.inf
     s[SUP_S.chatter_until] = -1.0
+    s[SUP_S.f_pred] = math.nan
+    s[SUP_S.f_pred_last] = math.nan
     cs = s[SUP_S.chatter:SUP_S.chatter + CH_S.N]
     for i in range(CH_S.N):
         cs[i] = 0.0
@@ -394,7 +447,7 @@ def model_limits(cfg: SupervisorConfig, stats: InputStats | None,
     """
     if stats is None:
         return {"checks": (), "speed_max_mps": math.inf, "spread_max_n": cfg.spread_max_n,
-                "implausible_n": jump_n, "source": "none"}
+                "implausible_n": jump_n, "error_n": math.inf, "source": "none"}
     if not stats.has_envelope:
         warn_no_envelope(stats)
         checks = tuple(
@@ -402,7 +455,7 @@ def model_limits(cfg: SupervisorConfig, stats: InputStats | None,
              1.0 / (s * (cfg.zscore_max_v if c == "v_tan_mps" else cfg.zscore_max)))
             for c, m, s in zip(stats.columns, stats.mean, stats.std, strict=True))
         return {"checks": checks, "speed_max_mps": math.inf, "spread_max_n": cfg.spread_max_n,
-                "implausible_n": jump_n, "source": "legacy"}
+                "implausible_n": jump_n, "error_n": math.inf, "source": "legacy"}
     checks = []
     for c, lo, hi, s in zip(stats.columns, stats.lo, stats.hi, stats.std, strict=True):
         if c == "v_tan_mps":          # the speed has its own envelope (model_speed)
@@ -415,9 +468,11 @@ def model_limits(cfg: SupervisorConfig, stats: InputStats | None,
         v_data = max(v_data, cfg.static_model_speed_mps)
     spread = stats.val_spread_q999_n
     step = stats.force_step_max_n
+    err = stats.val_error_q999_n
     return {"checks": tuple(checks), "speed_max_mps": (1.0 + cfg.speed_margin) * v_data,
             "spread_max_n": cfg.spread_factor * spread if spread else cfg.spread_max_n,
             "implausible_n": cfg.implausible_factor * step if step else jump_n,
+            "error_n": cfg.error_factor * err if err and cfg.error_factor > 0 else math.inf,
             "source": "envelope"}
 
 
@@ -439,6 +494,14 @@ def supervisor_params(cfg: SupervisorConfig, dt: float, rho_m: float, limits: di
     out[SUP_P.speed_max] = limits["speed_max_mps"]
     out[SUP_P.spread_max] = limits["spread_max_n"]
     out[SUP_P.implausible] = limits["implausible_n"]
+    # The hand-over (docs/design.md section 13.2): the residual's weight rises by
+    # dt / handover_s per period; off (the paper's form) it is 0 or 1.
+    on = cfg.enabled and cfg.handover_s > 0.0
+    out[SUP_P.w_step] = min(1.0, dt / cfg.handover_s) if on else 1.0
+    err = limits["error_n"] if cfg.enabled else math.inf
+    out[SUP_P.err_limit] = err
+    out[SUP_P.err_reenter] = cfg.error_reenter * err
+    out[SUP_P.err_gain] = min(1.0, dt / cfg.error_window_s)
     checks = limits["checks"]
     if len(checks) > ZTAB_MAX:
         raise ValueError(f"the supervisor checks at most {ZTAB_MAX} model inputs, got "
@@ -478,8 +541,10 @@ class Supervisor:
         chatter: the :class:`~vaicam.control.chatter.ChatterDetector`.
         max_ood_ratio: largest ``|x - centre| / half-width`` of any model input seen
             (>= 1: beyond its range); max_spread_n, max_prediction_step_n (|f_hat - f_z|),
-            max_force_step_n (between consecutive accepted readings), max_speed_mps:
-            largest values seen.
+            max_force_step_n (between consecutive accepted readings), max_speed_mps,
+            max_realised_error_n (``|f(k) - f_hat(k | k-1)|``): largest values seen.
+        realised_error_n: the EWMA of the realised one-step error (``model_error``).
+        weight: the trust weight w of the residual (0: untrusted, 1: applied in full).
 
     The checks themselves are the laws of this module (:func:`check_measurement`,
     :func:`check_model`, :func:`observe`); this object keeps their state.
@@ -530,6 +595,9 @@ class Supervisor:
     max_prediction_step_n = _slot("max_pred")
     max_speed_mps = _slot("max_speed")
     last_ood_ratio = _slot("last_ood")
+    max_realised_error_n = _slot("max_err")
+    realised_error_n = _slot("err_ewma")
+    weight = _slot("w")
     speed_steps = _slot("speed_steps", int)
     chatter_fallback_steps = _slot("chatter_fallback_steps", int)
 
@@ -606,6 +674,15 @@ class Supervisor:
         return bool(check_model(self.p, self.s, bool(ok), float(r_m), float(spread_n),
                                 float(f_hat_n), float(z_m), float(zdot_mps),
                                 float(v_tan_mps), float(f_z_n), float(x_f_m), float(y_m)))
+
+    def start_period(self) -> None:
+        """A new period (see :func:`period_start`): the force controller calls it first."""
+        period_start(self.s)
+
+    def expect(self, f_pred_n: float) -> None:
+        """The model's prediction of the next reading for the command applied now (see
+        :func:`expect`; :func:`realised_error` judges it in the next period)."""
+        expect(self.s, float(f_pred_n))
 
     def observe(self, f_z_n: float, r_m: float) -> None:
         """Feed the chatter detector (see :func:`observe`)."""

@@ -45,6 +45,8 @@ FAULT_CASES = {
     "garbage_model": "garbage_model:start=0.05,duration=0.05", "ood_speed": "ood_speed:speed=0.7",
     "surface_drop": "surface_drop:start=0.05,drop=0.002", "stiffness": "stiffness:scale=0.5",
     "bias": "bias:value=-3"}
+#: The controller of the fault-kind cases (the supervisor's reactions are what they test).
+FAULTED_CONTROLLER = "vaicam_safe"
 #: Features beside the paper's form: (controller, config changes).
 FEATURES = {
     "encoder": ("vaicam", {"plant": {"encoder_model": True}}),
@@ -54,8 +56,10 @@ FEATURES = {
     "critical_damping": ("dfc", {"impedance": {"damping_mode": "critical"}}),
     "dense": ("vaicam", {"optimizer": {"search": "dense"}}),
     "setpoint_beta": ("oracle", {"optimizer": {"beta_mode": "setpoint"}}),
-    "supervisor_off": ("vaicam", {"safety": {"supervisor": {"enabled": False}}}),
-    "chatter_fallback": ("vaicam", {"safety": {"supervisor": {"chatter_response": "fallback"}}}),
+    "supervisor_off": ("vaicam_plus", {"safety": {"supervisor": {"enabled": False}}}),
+    # (the realised-error check off: it drops a seeded model's residual before any chatter)
+    "chatter_fallback": ("vaicam_safe", {"safety": {"supervisor": {
+        "chatter_response": "fallback", "error_factor": 0.0}}}),
     "horizon": ("perfect", {"optimizer": {"horizon_steps": 3}}),
     "lookahead": ("vaicam_plus", {"optimizer_plus": {"lookahead_steps": 3,
                                                      "spread_weight": 0.5}}),
@@ -125,8 +129,9 @@ def cases(which: str = "all") -> dict[str, dict[str, Any]]:
     for name in CONTROLLERS:
         out[f"{name}/nominal"] = {"controller": name, "faults": None, "config": {}}
         out[f"{name}/faulted"] = {"controller": name, "faults": list(FAULTED), "config": {}}
-    for kind, spec in FAULT_CASES.items():
-        out[f"vaicam/fault:{kind}"] = {"controller": "vaicam", "faults": [spec], "config": {}}
+    for kind, spec in FAULT_CASES.items():     # the supervised VAICAM meets every fault
+        out[f"{FAULTED_CONTROLLER}/fault:{kind}"] = {"controller": FAULTED_CONTROLLER,
+                                                     "faults": [spec], "config": {}}
     for feature, (controller, changes) in FEATURES.items():
         out[f"{controller}/{feature}"] = {"controller": controller, "faults": None,
                                           "config": changes}

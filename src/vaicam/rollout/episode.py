@@ -48,7 +48,7 @@ import mujoco
 import numpy as np
 
 from vaicam.config import VaicamConfig, default_config, override
-from vaicam.control.builders import loop_extensions
+from vaicam.control.builders import loop_extensions, supervised_config
 from vaicam.control.cycle import ControlCycle, cycle_head, cycle_tail, cycle_torque
 from vaicam.control.force_controller import (
     FC_LOST,
@@ -180,6 +180,7 @@ def run_episode(cfg: VaicamConfig, *, position_ref=None, force_ref: SineForce | 
     """
     if loop not in LOOPS:
         raise VaicamError(f"loop must be one of {', '.join(LOOPS)}, got {loop!r}")
+    cfg = supervised_config(cfg)      # the row's supervision (the paper's ORACLE: none)
     inj = None
     if faults:
         inj = make_injector(faults, cfg.plant.timestep_s, seed=cfg.episode.seed)

@@ -126,7 +126,8 @@ def period_model(LI, D, W, P, S, pp, ps, noise, explore, log, k, t, f_ref, z_sta
         r = opt_run(O, I, z, mean, spread, herr, aerr, EI, EW, EM, X, state, ref,
                     fs[FC_S.x_fp], f_ref)
         flags = fc_model(fp, fs, pos[2], tw[2], norm2(tw[0], tw[1]), pos[1], r,
-                         O[OPT_O.ok] != 0.0, O[OPT_O.spread], O[OPT_O.f_hat])
+                         O[OPT_O.ok] != 0.0, O[OPT_O.spread], O[OPT_O.f_hat],
+                         O[OPT_O.f_hat0])
         if flags & FLAG_FALLBACK:
             if not opt_set_previous(O, 0.0, fs[FC_S.opt_x], True):
                 return -1

@@ -110,6 +110,7 @@ def supervisor_metrics(c: dict[str, np.ndarray], cfg: VaicamConfig, tau_nm: np.n
         "max_spread_n": sup.max_spread_n,
         "max_force_step_n": sup.max_force_step_n,
         "max_prediction_step_n": sup.max_prediction_step_n,
+        "max_realised_error_n": sup.max_realised_error_n,
         **safety_net_metrics(c, ctrl, dt),
     })
 
@@ -164,7 +165,9 @@ def safety_net_metrics(c: dict[str, np.ndarray], ctrl: ForceTrackingController,
         "tares_n": list(ctrl.tares),
         "f_bias_n": ctrl.f_bias_n,
         "supervisor_limits": {"source": lim["source"], "spread_max_n": lim["spread_max_n"],
-                              "implausible_n": lim["implausible_n"]},
+                              "implausible_n": lim["implausible_n"],
+                              "error_n": lim["error_n"] if np.isfinite(lim["error_n"])
+                              else None},
     }
 
 
