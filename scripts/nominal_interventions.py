@@ -1,6 +1,8 @@
 """How often each safety net acts on nominal, paper-style episodes (never the test set).
 
-Runs DFC, ORACLE and VAICAM on tuning lines: the test distribution (the 11 test
+Runs the DFC and the supervised ORACLE and VAICAM (``oracle_safe``, ``vaicam_safe``; on
+vaicam versions without these rows, ``oracle`` and ``vaicam``, which were supervised
+then) on tuning lines: the test distribution (the 11 test
 speeds, the test force references) drawn with the tuning seed 1000 instead of the
 test set's seed 0 (``vaicam.experiments.tune_plus.tuning_plans``), lines shortened
 to at most 1.2 m and 4 s. Per episode it records the RMSE, the peak force, a
@@ -51,7 +53,7 @@ def run_one(task):
     cfg = from_dict(extra) if extra else from_dict({})
     opt = layout = None
     if ctrl != "dfc":
-        lay = {"oracle": "sma", "vaicam": "dma"}[ctrl]
+        lay = "sma" if ctrl.startswith("oracle") else "dma"
         key = f"{models}/{lay}"
         if key not in _MODELS:
             _MODELS[key] = load_checkpoint(key, expected_layout=lay)
@@ -69,7 +71,7 @@ def run_one(task):
 def summary(records):
     """Per controller: episodes and periods in which each mechanism acted."""
     out = {}
-    for ctrl in ("dfc", "oracle", "vaicam"):
+    for ctrl in dict.fromkeys(r["controller"] for r in records):
         rs = [r for r in records if r["controller"] == ctrl]
         row = {"episodes": len(rs)}
         for k in ("governor_steps", "speed_beyond_steps", "fallback_steps", "chatter_steps",
@@ -100,8 +102,12 @@ def main(argv=None):
     extra = ({"safety": {"supervisor": {"chatter_response": a.chatter_response}}}
              if a.chatter_response else {})
     plans = tuning_plans(a.per_speed, SPEEDS, max_length_m=1.2, max_duration_s=4.0)
+    from vaicam.registry import CONTROLLERS
+
+    learned = ("oracle_safe", "vaicam_safe") if "vaicam_safe" in CONTROLLERS else (
+        "oracle", "vaicam")
     tasks = [(p.to_dict(), c, str(a.models), extra) for p in plans
-             for c in ("dfc", "oracle", "vaicam")]
+             for c in ("dfc", *learned)]
     records = run_tasks(run_one, tasks, workers=a.workers, progress=False)
     result = {"models": str(a.models), "chatter_response": a.chatter_response,
               "summary": summary(records), "episodes": records}

@@ -55,13 +55,14 @@ def test_campaign_writes_cases_and_every_case_survives(campaign):
     assert not failed
     assert data["summary"]["survived"] == data["summary"]["total"] == 15
     by = {(c["fault"], c["controller"]): c for c in cases}
-    assert by[("none", "vaicam")]["time_to_fallback_ms"] is None
-    assert by[("spike:value=200", "oracle")]["time_to_fallback_ms"] == 0.0
-    assert by[("nan_model:steps=50", "vaicam")]["fallback_steps"] >= 50
+    assert by[("none", "vaicam_safe")]["time_to_fallback_ms"] is None
+    assert by[("spike:value=200", "oracle_safe")]["time_to_fallback_ms"] == 0.0
+    assert by[("nan_model:steps=50", "vaicam_safe")]["fallback_steps"] >= 50
     assert not by[("nan_model:steps=50", "dfc")]["applicable"]
     md = (out / "faults.md").read_text()
     assert "15/15 cases survived" in md and "| `surface_drop" in md
     assert "2 model seed(s)" in md and "RMSE true N" in md and "yes (2/2)" in md
+    assert "| fault | dfc | oracle_safe | oracle_safe / dfc | vaicam_safe |" in md
 
 
 def test_campaign_cli_reuses_models_and_reports(campaign, capsys, monkeypatch):
@@ -69,7 +70,7 @@ def test_campaign_cli_reuses_models_and_reports(campaign, capsys, monkeypatch):
     dest = out / "cli"
     rc = cli.main(["faults", "--out", str(dest), "--sma", str(out / "models" / "sma"),
                    "--dma", str(out / "models" / "dma"), "--fault", "spike:value=-50",
-                   "--controllers", "dfc,vaicam", "--workers", "1", "--no-progress"])
+                   "--controllers", "dfc,vaicam_safe", "--workers", "1", "--no-progress"])
     assert rc == 0
     assert "4/4 cases survived" in capsys.readouterr().out      # baseline + the fault, x2
     cases = json.loads((dest / "faults.json").read_text())["cases"]
@@ -86,10 +87,10 @@ def test_campaign_cli_reuses_models_and_reports(campaign, capsys, monkeypatch):
 def test_same_seed_is_bit_identical_across_runs_and_worker_counts(campaign):
     out, _ = campaign
     cfg_d = to_dict(override(default_config(), "episode", speed_mps=0.2, length_m=0.3))
-    models = {"dfc": "", "vaicam": str(out / "models" / "dma")}
+    models = {"dfc": "", "vaicam_safe": str(out / "models" / "dma")}
     tasks = []
-    for spec, ctrl in (("none", "dfc"), ("garbage_model:start=0.5,duration=0.2", "vaicam"),
-                       ("spike:start=0.5,value=200", "vaicam")):
+    for spec, ctrl in (("none", "dfc"), ("garbage_model:start=0.5,duration=0.2", "vaicam_safe"),
+                       ("spike:start=0.5,value=200", "vaicam_safe")):
         c = dict(cfg_d, episode=dict(cfg_d["episode"], controller=ctrl, seed=3))
         tasks.append((spec, ctrl, 3, c, models[ctrl]))
     one = run_tasks(run_case, tasks, workers=1, progress=False)

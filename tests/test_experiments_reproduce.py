@@ -62,7 +62,8 @@ def test_quick_profile_writes_everything(quick_run):
     assert set(res["ma"]) >= {"speeds_mps", "rmse_sma_n", "rmse_dma_n", "std_sma_n",
                               "std_dma_n", "eta", "rmse_persistence_n", "slope_sma_n_per_mm",
                               "slope_dma_n_per_mm", "slope_plant_n_per_mm"}
-    assert set(res["control"]["rmse_n"]) == {"dfc", "dfc_tuned", "oracle", "vaicam"}
+    assert set(res["control"]["rmse_n"]) == {"dfc", "dfc_tuned", "oracle", "vaicam", "oracle_safe",
+                                             "vaicam_safe"}
     assert len(res["control"]["eta_dfc_tuned"]) == len(res["control"]["speeds_mps"])
     report = (out / "report.md").read_text()
     assert "## Headline" in report and "## How this run differs from the paper" in report

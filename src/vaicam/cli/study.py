@@ -161,6 +161,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     cfg = resolve_config(args)
     reproduce(args.profile, args.out, seed=args.seed_dataset, workers=positive_workers(args),
+              model_seeds=args.model_seeds,
               fresh=args.fresh, cfg=cfg, progress=not args.no_progress,
               executor=executor_of(args), extensions=args.extensions,
               variant=args.data_variant)
@@ -233,13 +234,13 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def _campaign_controllers(text: str) -> list[str]:
-    from vaicam.experiments.campaign import CONTROLLERS
+    from vaicam.experiments.campaign import ALLOWED
 
     names = [c.strip() for c in text.split(",") if c.strip()]
-    bad = [c for c in names if c not in CONTROLLERS]
+    bad = [c for c in names if c not in ALLOWED]
     if bad or not names:
         raise argparse.ArgumentTypeError(f"controllers must be a comma-separated subset of "
-                                         f"{', '.join(CONTROLLERS)}, got {text!r}")
+                                         f"{', '.join(ALLOWED)}, got {text!r}")
     return names
 
 
@@ -394,6 +395,10 @@ def _add_reproduce(sub) -> None:
                         "profile and models, and every other data variant's Experiments I "
                         "and II (OUT/<variant>/) on the same test set, as sections of "
                         "report.md")
+    r.add_argument("--model-seeds", type=int, default=1, dest="model_seeds",
+                   help="also run Experiment II's learned controllers with models of this "
+                        "many training seeds on the same data and report the spread per "
+                        "cell (default 1: the run's own models only)")
     add_data_variant_flag(r)
     add_workers_flags(r)
     r.set_defaults(func=cmd_reproduce)
@@ -421,10 +426,15 @@ def _add_bench(sub) -> None:
 
 
 def _add_faults(sub) -> None:
-    from vaicam.experiments.campaign import CAMPAIGN_LINES, CHATTER_RESPONSES, CONTROLLERS
+    from vaicam.experiments.campaign import (
+        ALLOWED,
+        CAMPAIGN_LINES,
+        CHATTER_RESPONSES,
+        CONTROLLERS,
+    )
 
     f = sub.add_parser("faults", help="fault-injection campaign (every fault x "
-                                      "dfc/oracle/vaicam x seeds)")
+                                      "dfc/oracle_safe/vaicam_safe x seeds)")
     f.add_argument("--out", type=Path, required=True, help="output folder (faults.md, .json)")
     f.add_argument("--seeds", type=int, default=1, help="seeds per case (default 1)")
     f.add_argument("--model-seeds", type=int, default=1,
@@ -439,7 +449,8 @@ def _add_faults(sub) -> None:
     f.add_argument("--dma", type=Path, help="DMA model folder (default: train a quick one)")
     f.add_argument("--epochs", type=int, help="epochs for models trained here")
     f.add_argument("--controllers", type=_campaign_controllers, default=list(CONTROLLERS),
-                   help="comma-separated subset of " + ",".join(CONTROLLERS))
+                   help="comma-separated subset of " + ",".join(ALLOWED) + " (default "
+                        + ",".join(CONTROLLERS) + ": the supervised ORACLE and VAICAM)")
     add_fault_argument(f)
     f.add_argument("--config", type=Path, help="JSON config applied to every case")
     f.add_argument("--workers", type=int, default=None, help="worker processes (default: all)")

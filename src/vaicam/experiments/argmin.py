@@ -189,13 +189,17 @@ def replace_section(report: str, title: str, body: str) -> str:
     return "\n".join([head.rstrip("\n") + "\n", *(s.rstrip("\n") + "\n" for s in sections)])
 
 
-def load_section(run_dir: str | Path, models_sha256: dict[str, str]) -> str | None:
-    """The report section of ``RUN/argmin/argmin.json`` when it was measured on these
-    models, else None (``vaicam reproduce`` adds it to the report it writes)."""
+def load_result(run_dir: str | Path, models_sha256: dict[str, str]) -> dict[str, Any] | None:
+    """``RUN/argmin/argmin.json`` when it was measured on these models, else None."""
     path = Path(run_dir) / "argmin" / "argmin.json"
     if not path.is_file():
         return None
     result = json.loads(path.read_text())
-    if result.get("models_sha256") != models_sha256:
-        return None
-    return SECTION + "\n\n" + agreement_markdown(result)
+    return result if result.get("models_sha256") == models_sha256 else None
+
+
+def load_section(run_dir: str | Path, models_sha256: dict[str, str]) -> str | None:
+    """The report section of ``RUN/argmin/argmin.json`` when it was measured on these
+    models, else None (``vaicam reproduce`` adds it to the report it writes)."""
+    result = load_result(run_dir, models_sha256)
+    return None if result is None else SECTION + "\n\n" + agreement_markdown(result)

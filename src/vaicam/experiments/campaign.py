@@ -1,7 +1,8 @@
 """The fault campaign (``vaicam faults``): every fault x controller x seed x model seed, on one line.
 
-Every fault of :data:`CAMPAIGN` (plus a fault-free baseline) x {dfc, oracle,
-vaicam} x seeds, in parallel (:func:`vaicam.runner.run_tasks`), on one line
+Every fault of :data:`CAMPAIGN` (plus a fault-free baseline) x {dfc, oracle_safe,
+vaicam_safe} (the supervised ORACLE and VAICAM; the paper's unsupervised ``oracle`` and
+``vaicam`` may be asked for) x seeds, in parallel (:func:`vaicam.runner.run_tasks`), on one line
 (0.2 m/s, sinusoidal force 12 +- 3 N at 0.5 Hz), writing ``faults.json`` and
 ``faults.md``. Model faults on the DFC are run too (it has no model: they must
 change nothing) and marked not applicable. The faults themselves (grammar,
@@ -47,7 +48,9 @@ CAMPAIGN: tuple[str, ...] = (
     "ood_speed:speed=1.0", "surface_drop:drop=0.005",
     "stiffness:scale=0.5", "stiffness:scale=2",
 )
-CONTROLLERS = ("dfc", "oracle", "vaicam")
+CONTROLLERS = ("dfc", "oracle_safe", "vaicam_safe")
+#: What ``--controllers`` may name: the default ones and the paper's unsupervised forms.
+ALLOWED = (*CONTROLLERS, "oracle", "vaicam")
 #: The campaign's line per profile: (speed m/s, length m).
 CAMPAIGN_LINES = {"quick": (0.2, 0.6), "paper": (0.2, 1.2)}
 #: Chatter responses the campaign may run with (``safety.supervisor.chatter_response``).
@@ -171,9 +174,9 @@ def _validate(profile, seeds, model_seeds, controllers, faults, chatter_response
     for name, v in (("--seeds", seeds), ("--model-seeds", model_seeds)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
-    bad = [c for c in controllers if c not in CONTROLLERS]
+    bad = [c for c in controllers if c not in ALLOWED]
     if bad:
-        raise ConfigError(f"unknown controller {bad[0]!r}; valid: {', '.join(CONTROLLERS)}")
+        raise ConfigError(f"unknown controller {bad[0]!r}; valid: {', '.join(ALLOWED)}")
     if chatter_response not in CHATTER_RESPONSES:
         raise ConfigError(f"chatter response must be one of {', '.join(CHATTER_RESPONSES)}, "
                           f"got {chatter_response!r}")
@@ -199,7 +202,7 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
         sma, dma: model folders; missing ones are trained (quick data) into OUT/models.
         workers: parallel episodes (None = all cores).
         faults: spec strings to run (default :data:`CAMPAIGN`); ``none`` = baseline.
-        controllers: subset of dfc, oracle, vaicam.
+        controllers: subset of dfc, oracle_safe, vaicam_safe, oracle, vaicam.
         epochs: training epochs of missing models (default 10 quick / cfg's otherwise).
         cfg: base configuration of every case and of models trained here (default:
             the paper's).
@@ -259,7 +262,9 @@ def _campaign_models(out: Path, controllers, profile, cfg, sma, dma, workers, pr
     dirs = ensure_seeded_models(out, ("sma", "dma"), "quick", base, range(model_seeds),
                                 workers=workers, progress=progress, given=given,
                                 epochs=epochs)
-    model_of.update(oracle=dirs["sma"], vaicam=dirs["dma"])
+    for c in controllers:
+        if c != "dfc":
+            model_of[c] = dirs[layout_of(c)]
     return model_of
 
 
@@ -326,7 +331,34 @@ def campaign_markdown(result: dict[str, Any]) -> str:
         lines.append(_case_row(c, result["seeds"] > 1))
     if s["failed"]:
         lines += ["", "Not survived: " + "; ".join(s["failed"])]
+    lines += _rmse_beside_dfc(result)
     return "\n".join(lines) + "\n"
+
+
+def _rmse_beside_dfc(result: dict[str, Any]) -> list[str]:
+    """Per fault, each controller's RMSE against the true force (mean over the seeds and
+    model seeds) and its ratio to the DFC's under the same fault."""
+    ctrls = result["controllers"]
+    if "dfc" not in ctrls or len(ctrls) < 2:
+        return []
+    by: dict[tuple, list[float]] = {}
+    for c in result["cases"]:
+        if c.get("rmse_true_n") is not None:
+            by.setdefault((c["fault"], c["controller"]), []).append(c["rmse_true_n"])
+    mean = {k: sum(v) / len(v) for k, v in by.items()}
+    others = [c for c in ctrls if c != "dfc"]
+    lines = ["", "RMSE against the true contact force under each fault [N] (mean over the "
+             "seeds and model seeds), and each learned controller's ratio to the DFC:", "",
+             "| fault | dfc | " + " | ".join(f"{c} | {c} / dfc" for c in others) + " |",
+             "|---|---|" + "---|---|" * len(others)]
+    for spec in result["faults"]:
+        d = mean.get((spec, "dfc"))
+        cells = [fmt_value(d, 3)]
+        for c in others:
+            v = mean.get((spec, c))
+            cells += [fmt_value(v, 3), fmt_value(v / d if v is not None and d else None, 2)]
+        lines.append(f"| `{spec}` | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _case_row(c: dict[str, Any], show_seed: bool) -> str:

@@ -9,7 +9,11 @@ interrupted run resumes where it stopped. The RMSE window is the line segment
 
 ``dfc`` is the paper's DFC (its runs are the test set itself); ``dfc_tuned`` is the
 same PI law with the gains of ``vaicam tune-dfc`` (training plans only), the
-strongest baseline of its kind; ``eta`` is given against both.
+strongest baseline of its kind; ``eta`` is given against both. ``oracle`` and
+``vaicam`` are the paper's controllers, without a supervisor (the paper's form);
+``oracle_safe`` and ``vaicam_safe`` are the same with the safety supervisor, reported
+beside them with the supervisor's per-check counts per cell (``faults_detected``) and
+the acceptance ratio against their fallback DFC (:mod:`vaicam.experiments.supervision`).
 
 A plug-in controller (``package.module:Class``, ``file.py:Class`` or an entry
 point; :mod:`vaicam.control.plugin`, docs/own_controller.md) runs beside them on
@@ -33,10 +37,10 @@ from vaicam.control.phases import LINE
 from vaicam.data.episodes import load_dataset
 from vaicam.data.protocols import EpisodePlan
 from vaicam.errors import ConfigError
-from vaicam.io import atomic_write_json, sha256_file
+from vaicam.io import atomic_write_json, atomic_write_text, sha256_file
 from vaicam.registry import NAMES, controller_info, file_stem, is_plugin_name, layout_of
 
-CONTROLLERS = ("dfc", "dfc_tuned", "oracle", "vaicam")
+CONTROLLERS = ("dfc", "dfc_tuned", "oracle", "vaicam", "oracle_safe", "vaicam_safe")
 TRACE_SPEED_MPS = 0.20
 TRACE_DECIMATE = 10  # keep every 10th sample (100 Hz) of the traced episode
 
@@ -307,6 +311,23 @@ def _safety_summary(index, results, controllers, speeds) -> dict[str, Any]:
             "safety_nets": {c: dict(nets[c]) for c in controllers}, "violations": violations}
 
 
+def _supervision_summary(index, results, controllers, speeds) -> dict[str, Any]:
+    """Per controller and speed: the supervisor's detections by kind (summed over the
+    cell's episodes) and the share of line periods at the fallback."""
+    from vaicam.experiments.supervision import count_checks
+
+    per: dict[tuple, list[dict]] = defaultdict(list)
+    fb: dict[tuple, list[float]] = defaultdict(list)
+    for (ctrl, p), r in zip(index, results, strict=True):
+        v = round(p.params["speed_mps"], 4)
+        per[ctrl, v].append(r["metrics"])
+        fb[ctrl, v].append(float(r.get("fallback_fraction", 0.0)))
+    return {"faults_detected": {c: [count_checks(per[c, v]) for v in speeds]
+                                for c in controllers},
+            "fallback_fraction_per_speed": {c: [float(np.mean(fb[c, v])) if fb[c, v] else None
+                                                for v in speeds] for c in controllers}}
+
+
 def _models_of(controllers, sma_dir, dma_dir) -> dict[str, tuple[str, str]]:
     """``{controller: (model folder, its sha256)}`` of the controllers that need a model."""
     given = {"sma": sma_dir, "dma": dma_dir}
@@ -342,7 +363,8 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     ``dma_dir`` may be None when no controller needs that model.
     """
     from vaicam.experiments.models import variant_label
-    from vaicam.experiments.report import write_control_outputs
+    from vaicam.experiments.report import supervision_part, write_control_outputs
+    from vaicam.experiments.supervision import acceptance
     from vaicam.provenance import Stopwatch
 
     watch = Stopwatch()
@@ -386,6 +408,10 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     control["rmse_true_n"] = nets_extra["rmse_true_n"]
     control["sensor_hold_steps"] = nets_extra["sensor_hold_steps"]
     control["safety_nets"] = nets_extra["safety_nets"]
+    control.update(_supervision_summary(index, results, controllers, speeds))
+    control["acceptance"] = acceptance(control["rmse_n"], controllers,
+                                       base.safety.supervisor.enabled)
+    atomic_write_text(out / "table_supervision.md", supervision_part(control))
     atomic_write_json(out / "control.json", control)
     watch.write(out)               # out/provenance.json: code, libraries, machine, time
     return control

@@ -4,8 +4,11 @@ surfaces and VAICAM+.
 Controllers (``vaicam.control.builders``):
 
     dfc          the base controller
-    oracle       DFC + residual on the SMA (static data)
-    vaicam       DFC + residual on the DMA (moving data, default table)
+    oracle       DFC + residual on the SMA (static data), as in the paper: no supervisor
+    vaicam       DFC + residual on the DMA (moving data, default table), no supervisor
+    oracle_safe, vaicam_safe
+                 the same with the safety supervisor (its per-check counts per cell and
+                 the acceptance ratio against the DFC: :mod:`vaicam.experiments.supervision`)
     vaicam_plus  VAICAM with the kept VAICAM+ extensions (docs/vaicam_plus.md)
     vaicam_p     VAICAM on the DMA-P: tangential position in the state, trained on
                  varied surfaces (protocol ``dma_surf``; never on the unseen ones)
@@ -66,9 +69,9 @@ from vaicam.io import atomic_write_json, atomic_write_text, sha256_file
 from vaicam.ma.layouts import LAYOUTS
 from vaicam.registry import file_stem, is_plugin_name, layout_of
 
-EXT_CONTROLLERS = ("dfc", "dfc_tuned", "oracle", "vaicam", "vaicam_plus", "vaicam_p", "hybrid",
-                   "perfect", "vaicam_m", "vaicam_m_plus", "vaicam_m_tuned",
-                   "vaicam_m_plus_tuned")
+EXT_CONTROLLERS = ("dfc", "dfc_tuned", "oracle", "vaicam", "oracle_safe", "vaicam_safe",
+                   "vaicam_plus", "vaicam_p", "hybrid", "perfect", "vaicam_m", "vaicam_m_plus",
+                   "vaicam_m_tuned", "vaicam_m_plus_tuned")
 #: (surface name, what it stands for)
 EXT_SURFACES = (("default", "training table (standard test set)"),
                 ("soft", "unseen: uniformly softer"),
@@ -174,7 +177,8 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, *,
     results = run_groups_longest_first(
         tasks, lambda t: weight.get(t[2], 3.0) * sim_seconds(t[0]), "experiment III",
         workers, progress, executor)
-    ext = summarize(index, results, controllers, surfaces, (sizes or EXT_SIZES[profile]).speeds)
+    ext = summarize(index, results, controllers, surfaces, (sizes or EXT_SIZES[profile]).speeds,
+                    supervisor_on=cfg.safety.supervisor.enabled)
     ext["profile"] = profile
     if sizes is not None:
         ext["reduced"] = {"speeds_mps": list(sizes.speeds), "per_speed": sizes.per_speed}
@@ -212,11 +216,14 @@ def write_model_quality(out: Path, mdirs: dict[str, Path], profile: str, cfg: Va
     return q
 
 
-def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
+def summarize(index, results, controllers, surfaces, speeds,
+              supervisor_on: bool = True) -> dict[str, Any]:
     """Per controller, surface and speed: the cell (:func:`~vaicam.experiments.cells.cell_stats`:
     RMSE mean/std over the episodes with a window, early-ended ones included; counts);
-    ratios; safety counts."""
+    ratios; safety counts; the supervisor's detections by kind and the acceptance ratio
+    of the supervised controllers against their DFC (``supervisor_on``: the config's)."""
     from vaicam.experiments.cells import cell_stats, has_window
+    from vaicam.experiments.supervision import acceptance, count_checks
 
     per: dict[tuple, list[dict]] = defaultdict(list)
     per_true: dict[tuple, list[float]] = defaultdict(list)   # against the true force
@@ -224,9 +231,12 @@ def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
     viol: dict[str, int] = defaultdict(int)
     not_done: dict[str, int] = defaultdict(int)
     fallback: dict[tuple, list[float]] = defaultdict(list)
+    fb_cell: dict[tuple, list[float]] = defaultdict(list)
     for (ctrl, surface, p), r in zip(index, results, strict=True):
         m = r["metrics"]
         per[ctrl, surface, round(p.params["speed_mps"], 4)].append(m)
+        fb_cell[ctrl, surface, round(p.params["speed_mps"], 4)].append(
+            r.get("fallback_fraction", 0.0))
         if has_window(m.get("rmse_true_n")):
             per_true[ctrl, surface, round(p.params["speed_mps"], 4)].append(m["rmse_true_n"])
         holds[ctrl] += int(m.get("sensor_hold_steps", 0) or 0)
@@ -253,9 +263,16 @@ def summarize(index, results, controllers, surfaces, speeds) -> dict[str, Any]:
                     for x, y in zip(rmse[a][s]["mean"], rmse[b][s]["mean"], strict=True)]
                 for s in surfaces}
 
+    checks = {c: {s: [count_checks(per[c, s, v]) for v in speeds] for s in surfaces}
+              for c in controllers}
+    fb_speed = {c: {s: [float(np.mean(fb_cell[c, s, v])) if fb_cell[c, s, v] else None
+                        for v in speeds] for s in surfaces} for c in controllers}
+    accept = {s: acceptance({c: rmse[c][s]["mean"] for c in controllers}, controllers,
+                            supervisor_on) for s in surfaces}
     return {"speeds_mps": speeds, "surfaces": surfaces,
             "surface_notes": dict(EXT_SURFACES), "controllers": list(controllers),
-            "rmse_n": rmse,
+            "rmse_n": rmse, "faults_detected": checks, "fallback_fraction_per_speed": fb_speed,
+            "acceptance": accept,
             "ratio_vaicam_over_perfect": ratio("vaicam", "perfect"),
             "ratio_vaicam_plus_over_vaicam": ratio("vaicam_plus", "vaicam"),
             "ratio_vaicam_plus_over_perfect": ratio("vaicam_plus", "perfect"),
@@ -308,6 +325,7 @@ def extensions_table_markdown(ext: dict[str, Any]) -> str:
         if fb:
             lines += ["", "Supervisor fallback (residual forced to 0) on the line: "
                       + ", ".join(fb) + "."]
+        lines += _supervision_lines(ext, s)
         lines.append("")
     if "data_variant" in ext:
         from vaicam.experiments.report import variant_line
@@ -324,6 +342,20 @@ def extensions_table_markdown(ext: dict[str, Any]) -> str:
                  + ", ".join(f"{c} {ext['episodes_not_completed'].get(c, 0)}" for c in ctrls)
                  + ".")
     return "\n".join(lines) + "\n"
+
+
+def _supervision_lines(ext: dict[str, Any], s: str) -> list[str]:
+    """The supervised controllers on surface ``s``: acceptance ratio, fallback share and
+    per-check counts per speed (:func:`~vaicam.experiments.supervision.supervision_markdown`)."""
+    from vaicam.experiments.supervision import supervision_markdown
+
+    acc = (ext.get("acceptance") or {}).get(s)
+    if not acc:
+        return []
+    text = supervision_markdown(
+        ext["speeds_mps"], acc, {c: v[s] for c, v in ext.get("faults_detected", {}).items()},
+        {c: v[s] for c, v in ext.get("fallback_fraction_per_speed", {}).items()})
+    return ["", text.rstrip("\n")]
 
 
 def _true_force_lines(ext: dict[str, Any], s: str, ctrls) -> list[str]:

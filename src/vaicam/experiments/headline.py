@@ -30,7 +30,9 @@ MARK_START = "<!-- headline:start -->"
 MARK_END = "<!-- headline:end -->"
 #: The controllers of the table: (key, header, in the paper).
 COLUMNS = (("dfc", "DFC (paper)", True), ("dfc_tuned", "DFC tuned", False),
-           ("oracle", "ORACLE", True), ("vaicam", "VAICAM", True))
+           ("oracle", "ORACLE", True), ("vaicam", "VAICAM", True),
+           ("oracle_safe", "ORACLE (supervised)", False),
+           ("vaicam_safe", "VAICAM (supervised)", False))
 _DASH = "—"
 
 
@@ -138,7 +140,13 @@ def headline_markdown(results: Mapping[str, Any], run_label: str = "DIR") -> str
     lines = [f"Force-tracking RMSE [N] of Experiment II, mean over {n_text} test lines per "
              f"speed: the paper's {PAPER_NAMES['table_control']} (Gazebo) / this run "
              "(MuJoCo). DFC tuned is not in the paper: the same PI law with gains from "
-             "`vaicam tune-dfc`, the strongest baseline we know.", "",
+             "`vaicam tune-dfc`, the strongest baseline we know."
+             + (" ORACLE and VAICAM are the paper's controllers, run as the paper runs them "
+                "(no supervisor); ORACLE (supervised) and VAICAM (supervised) are the same "
+                "with vaicam's safety supervisor, which hands the command to the DFC "
+                "(paper) where it does not trust the model (not in the paper)."
+                if any(k in control["rmse_n"] for k in ("oracle_safe", "vaicam_safe"))
+                else ""), "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
              *_rows(control, speeds), ""]
     for extra in (_wins_line(control, speeds), _ma_line(results.get("ma"))):

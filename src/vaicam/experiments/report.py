@@ -73,11 +73,13 @@ PAPER_CONTROL = MappingProxyType({
 #: Controllers of the paper, in table order.
 PAPER_CONTROLLERS = ("dfc", "oracle", "vaicam")
 #: Column order of the controllers of our tables; others follow in the order given.
-TABLE_ORDER = ("dfc", "dfc_tuned", "oracle", "vaicam")
+TABLE_ORDER = ("dfc", "dfc_tuned", "oracle", "vaicam", "oracle_safe", "vaicam_safe")
 _LABELS = {"dfc": "DFC (paper)", "dfc_tuned": "DFC tuned", "oracle": "ORACLE",
-           "vaicam": "VAICAM", "sma": "SMA", "dma": "DMA"}
+           "vaicam": "VAICAM", "oracle_safe": "ORACLE (supervised)",
+           "vaicam_safe": "VAICAM (supervised)", "sma": "SMA", "dma": "DMA"}
 _COLORS = {"dfc": "tab:gray", "dfc_tuned": "tab:green", "oracle": "tab:orange",
-           "vaicam": "tab:blue", "sma": "tab:orange", "dma": "tab:blue"}
+           "vaicam": "tab:blue", "oracle_safe": "tab:brown", "vaicam_safe": "tab:purple",
+           "sma": "tab:orange", "dma": "tab:blue"}
 TRACE_SPEED_MPS = 0.20
 _DASH = "—"
 
@@ -453,6 +455,20 @@ def _true_force_table(control: Mapping[str, Any], ctrls: Sequence[str]) -> str:
             f"periods: {note}):\n\n" + _md_table(header, rows))
 
 
+def supervision_part(control: Mapping[str, Any]) -> str:
+    """The supervised controllers of Experiment II: the acceptance ratio against their
+    fallback DFC, the fallback share and the per-check counts per speed (empty when no
+    supervised controller ran)."""
+    from vaicam.experiments.supervision import supervision_markdown
+
+    if not control.get("acceptance"):
+        return ""
+    return supervision_markdown(control["speeds_mps"], control["acceptance"],
+                                control.get("faults_detected", {}),
+                                control.get("fallback_fraction_per_speed", {}),
+                                {c: _label(c) for c in control["rmse_n"]})
+
+
 def control_caption(control: Mapping[str, Any]) -> str:
     """What the Experiment II table shows, in words (both DFCs, the rule, the variant)."""
     from vaicam.experiments.cells import EARLY_RULE
@@ -460,9 +476,13 @@ def control_caption(control: Mapping[str, Any]) -> str:
     tuned = ("; DFC tuned = the same PI law with gains from `vaicam tune-dfc` on the DMA "
              "training plans (never a test line), η DFC tuned = DFC tuned / VAICAM"
              if "dfc_tuned" in control["rmse_n"] else "")
+    safe = ("; ORACLE and VAICAM = the paper's controllers as the paper runs them, without "
+            "a supervisor; (supervised) = the same with vaicam's safety supervisor "
+            "(`oracle_safe`, `vaicam_safe`)"
+            if any(c in control["rmse_n"] for c in ("oracle_safe", "vaicam_safe")) else "")
     return ("Average force-tracking RMSE across trajectories (mean ± std). DFC (paper) = "
             "the paper's DFC with the paper's gains, η DFC (paper) = DFC (paper) / VAICAM"
-            + tuned + "; η ORACLE = ORACLE / VAICAM; η > 1 favours VAICAM. "
+            + tuned + safe + "; η ORACLE = ORACLE / VAICAM; η > 1 favours VAICAM. "
             + EARLY_RULE + " " + variant_line(control.get("data_variant")) + "\n\n")
 
 
@@ -795,7 +815,9 @@ def _control_part(out: Path, control: Mapping[str, Any] | None, figures: bool = 
     notes = [overlap_sentence(o) for o in control.get("trace_overlaps") or ()]
     note = (f"In `{trace_fig}`: " + "; ".join(notes) + ".\n\n"
             if figures and notes and (out / trace_fig).is_file() else "")
+    sup = supervision_part(control)
     return (control_caption(control) + control_table_markdown(control) + "\n"
+            + (sup + "\n" if sup else "")
             + (_figure_links(out, [("fig_control_rmse_vs_speed.png", "control RMSE vs speed"),
                                    (trace_fig, "force tracking at 0.20 m/s")])
                if figures else "") + note)
@@ -814,7 +836,8 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
                  config: Mapping[str, Any], extra_sections: Sequence[str] | None = None,
                  variants: Mapping[str, Mapping[str, Any]] | None = None,
                  data_variant: str | None = None,
-                 provenance: Mapping[str, Any] | None = None) -> None:
+                 provenance: Mapping[str, Any] | None = None,
+                 argmin: Mapping[str, Any] | None = None) -> None:
     """Write ``report.md`` and ``results.json`` for a finished run.
 
     Args:
@@ -830,6 +853,8 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
         data_variant: The main run's training-data variant.
         provenance: :func:`vaicam.provenance.collect` of the run (None: collected now,
             without a start time).
+        argmin: the run's ``vaicam bench --argmin`` result (``argmin.json``) when it was
+            measured on the run's models (the differences section quotes it).
     """
     from vaicam.experiments.report_text import (
         differences_section,
@@ -855,7 +880,7 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
     if caveat:
         parts.append(caveat)
     parts += [headline_section(ma, control, config),
-             differences_section(config, control, variant)]
+             differences_section(config, control, variant, argmin)]
     parts.append("## Experiment I: model approximators (the paper's "
                  f"{PAPER_NAMES['table_ma']} and {PAPER_NAMES['fig_ma']})\n")
     parts.append(_ma_part(out, ma))

@@ -62,6 +62,11 @@ def profile_caveat(profile: str, ma: Mapping[str, Any] | None,
             "compare.\n")
 
 
+#: Names of the learned controllers in the headline.
+NAMES = {"oracle": "ORACLE", "vaicam": "VAICAM", "oracle_safe": "ORACLE (supervised)",
+         "vaicam_safe": "VAICAM (supervised)"}
+
+
 def compare_line(control: Mapping[str, Any], learned: str, baseline: str) -> str | None:
     """One sentence: ``learned`` against ``baseline`` over the speeds (mean ratio, wins)."""
     rmse = control["rmse_n"]
@@ -70,7 +75,7 @@ def compare_line(control: Mapping[str, Any], learned: str, baseline: str) -> str
     ratios = [a / b for a, b in zip(rmse[baseline], rmse[learned], strict=True)
               if a is not None and b]
     wins, n = _wins(rmse[baseline], rmse[learned])
-    return (f"{learned.upper()} has the lower RMSE at {wins} of {n} speeds; "
+    return (f"{NAMES.get(learned, learned.upper())} has the lower RMSE at {wins} of {n} speeds; "
             f"RMSE({baseline}) / RMSE({learned}) = {_f(min(ratios))} … {_f(max(ratios))} "
             f"(mean {_f(float(np.mean(ratios)))})")
 
@@ -88,7 +93,13 @@ def headline_section(ma: Mapping[str, Any] | None, control: Mapping[str, Any] | 
              "plans only (docs/dfc_tuned.md): the strongest baseline of this kind that we "
              "know. The paper compares with the first only."]
     if control is not None:
-        for learned in ("vaicam", "oracle"):
+        if any(c in control["rmse_n"] for c in ("oracle_safe", "vaicam_safe")):
+            lines.append("- **ORACLE** and **VAICAM** are the paper's controllers as the "
+                         "paper runs them, without a supervisor. **ORACLE (supervised)** and "
+                         "**VAICAM (supervised)** (`oracle_safe`, `vaicam_safe`) are the "
+                         "same with vaicam's safety supervisor, which hands the command to "
+                         "the DFC (paper) wherever it does not trust the model.")
+        for learned in ("vaicam", "oracle", "vaicam_safe", "oracle_safe"):
             for base, name in (("dfc", "DFC (paper)"), ("dfc_tuned", "DFC tuned")):
                 line = compare_line(control, learned, base)
                 if line:
@@ -96,6 +107,7 @@ def headline_section(ma: Mapping[str, Any] | None, control: Mapping[str, Any] | 
         line = compare_line(control, "vaicam", "oracle")
         if line:
             lines.append(f"- VAICAM against ORACLE: {line}.")
+        lines += _acceptance_lines(control)
     if ma is not None:
         wins, n = _wins(ma["rmse_sma_n"], ma["rmse_dma_n"])
         eta = _finite(ma["eta"])
@@ -104,6 +116,21 @@ def headline_section(ma: Mapping[str, Any] | None, control: Mapping[str, Any] | 
                      f"{_f(eta[-1])} at the highest speed)"
                      + _persistence_clause(ma) + _slope_clause(ma) + ".")
     return "\n".join(lines) + "\n"
+
+
+def _acceptance_lines(control: Mapping[str, Any]) -> list[str]:
+    """The acceptance rule as measured: each supervised controller's largest RMSE ratio
+    to its fallback DFC over the speeds."""
+    from vaicam.experiments.supervision import ACCEPT_MAX
+
+    out = []
+    for name, a in (control.get("acceptance") or {}).items():
+        if a.get("max") is None:
+            continue
+        verdict = "within" if a["max"] <= ACCEPT_MAX else "beyond"
+        out.append(f"- Acceptance: {NAMES.get(name, name)} / {a['fallback']} is at most "
+                   f"{a['max']:.3f} over the speeds ({verdict} the rule's {ACCEPT_MAX:g}).")
+    return out
 
 
 def _persistence_clause(ma: Mapping[str, Any]) -> str:
@@ -124,10 +151,12 @@ def _slope_clause(ma: Mapping[str, Any]) -> str:
 
 
 def differences_section(config: Mapping[str, Any], control: Mapping[str, Any] | None,
-                        data_variant: str) -> str:
-    """Every place where this run's defaults differ from the paper's method, and why."""
+                        data_variant: str, argmin: Mapping[str, Any] | None = None) -> str:
+    """Every place where this run's defaults differ from the paper's method, and why
+    (``argmin``: this run's ``vaicam bench --argmin`` result, when it was measured)."""
     opt = config.get("optimizer", {})
-    sup = config.get("safety", {}).get("supervisor", {})
+    safety = config.get("safety", {})
+    sup = safety.get("supervisor", {})
     plant = config.get("plant", {})
     fb = (control or {}).get("fallback_fraction", {})
     items = [
@@ -136,10 +165,11 @@ def differences_section(config: Mapping[str, Any], control: Mapping[str, Any] | 
         f"Contact: `{plant.get('contact_model')}` -- a frictionless MuJoCo normal contact plus "
         "an explicit regularised Coulomb force, because MuJoCo's native friction chatters "
         "while sliding (docs/design.md §5).",
-        _search_item(opt),
+        _search_item(opt, argmin),
         _supervisor_item(sup, fb),
-        "Safety layer: torque-rate and torque limits, a 60 N force limit and a workspace box "
-        "on every command (docs/design.md §13.1); the paper states none.",
+        "Safety layer: torque-rate and torque limits, a "
+        f"{_f(safety.get('force_limit_n'))} N force limit and a workspace box on every "
+        "command (docs/design.md §13.1); the paper states none.",
         "Impedance damping `D (xdot_d - xdot)` instead of the paper's `+ D xdot`, and an "
         "axis-angle orientation error (docs/design.md §7): the paper's forms are not a "
         "damping and not a rotation error.",
@@ -157,23 +187,41 @@ def differences_section(config: Mapping[str, Any], control: Mapping[str, Any] | 
             + "\n".join(f"- {x}" for x in items if x) + "\n")
 
 
-def _search_item(opt: Mapping[str, Any]) -> str:
+def _search_item(opt: Mapping[str, Any], argmin: Mapping[str, Any] | None = None) -> str:
     if opt.get("search") != "coarse_to_fine":
         return (f"Residual search: `{opt.get('search')}` over {opt.get('grid_points')} "
                 "points (the paper's grid resolution is not given).")
-    return ("Residual search: `coarse_to_fine` (a few evaluations per step) instead of "
-            f"evaluating all {opt.get('grid_points')} grid points; it reached the dense "
-            "argmin within one cell on 100 % of the closed-loop steps `vaicam bench` "
-            "replays (docs/design.md §9, §17; `optimizer.search = \"dense\"` is the "
-            "reference mode).")
+    text = ("Residual search: `coarse_to_fine` (a few evaluations per step) instead of "
+            f"evaluating all {opt.get('grid_points')} grid points (docs/design.md §9, §17; "
+            "`optimizer.search = \"dense\"` is the reference mode). ")
+    summary = (argmin or {}).get("summary") or {}
+    if not summary:
+        return text + ("Its agreement with the dense argmin on this run's test lines is "
+                       "measured by `vaicam bench --argmin` (not run on this run's models).")
+    return text + "On the first test line of every speed (`vaicam bench --argmin`) it chose " \
+        "the dense grid's argmin on " + ", ".join(
+            f"{_pct(s['exact'])} % of {NAMES.get(c, c)}'s steps (within one cell on "
+            f"{_pct(s['within_one_cell'])} %, at most {s['max_cells']} cells off)"
+            for c, s in summary.items()) + "."
+
+
+def _pct(share: float) -> str:
+    """A share in percent with two decimals that never rounds up to 100 (or down to 0)."""
+    text = f"{100 * share:.2f}"
+    if share < 1.0 and text == "100.00":
+        return "> 99.99"
+    return "< 0.01" if share > 0.0 and text == "0.00" else text
 
 
 def _supervisor_item(sup: Mapping[str, Any], fb: Mapping[str, float]) -> str:
     if not sup.get("enabled", True):
         return "Supervisor: off (only non-finite readings are rejected)."
-    share = ", ".join(f"{k} {100 * v:.3g} %" for k, v in fb.items() if k in ("oracle", "vaicam"))
-    return ("Supervisor: on (docs/design.md §13.2): it vets every reading and drops the "
-            "residual to 0 (plain DFC) while the model is not trusted; the paper has none."
+    share = ", ".join(f"{NAMES.get(k, k)} {100 * v:.3g} %" for k, v in fb.items()
+                      if k in ("oracle_safe", "vaicam_safe"))
+    return ("Supervisor (docs/design.md §13.2): the paper's ORACLE and VAICAM run without "
+            "it, as in the paper; ORACLE (supervised) and VAICAM (supervised) add it: it "
+            "vets every reading and hands the command to the DFC, continuously, while the "
+            "model is not trusted. The DFCs run with its sensor checks."
             + (f" Share of line steps with the residual forced to 0 in Experiment II: "
                f"{share}." if share else ""))
 

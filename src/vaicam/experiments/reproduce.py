@@ -105,10 +105,12 @@ def _variant_stages(timer: _Timer, root: Path, prefix: str, profile: str, seed: 
 def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None = None,
               fresh: bool = False, cfg: VaicamConfig | None = None, progress: bool = True,
               executor=None, extensions: bool = False,
-              variant: str = DEFAULT_DATA_VARIANT) -> dict[str, Any]:
+              variant: str = DEFAULT_DATA_VARIANT, model_seeds: int = 1) -> dict[str, Any]:
     """Run (or resume) the study on the training-data ``variant`` (default ``paper``: the
     paper's protocol). ``extensions`` adds Experiment III (DIR/extensions/) and every
     other data variant's Experiments I and II (DIR/<variant>/, on the same test set).
+    ``model_seeds`` > 1 adds Experiment II's learned controllers with models of that many
+    training seeds on the same data (:mod:`vaicam.experiments.model_seeds`).
 
     ``out`` is locked while the study runs (:func:`vaicam.io.output_folder`): a second
     process on the same folder fails at once; ``fresh`` empties it under the lock.
@@ -116,19 +118,21 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
     data_variant(variant)                                   # one-line error before any work
     if profile not in PROFILES:       # validate before the folder exists
         raise ConfigError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
+    if isinstance(model_seeds, bool) or not isinstance(model_seeds, int) or model_seeds < 1:
+        raise ConfigError(f"--model-seeds must be an integer >= 1, got {model_seeds!r}")
     with output_folder(out) as out:   # one process per output folder
         if fresh:
             for child in out.iterdir():
                 if child.name != LOCK_FILE:
                     shutil.rmtree(child) if child.is_dir() else child.unlink()
         return _reproduce(profile, out, seed, workers, cfg, progress, executor, extensions,
-                          variant)
+                          variant, model_seeds)
 
 
 def _reproduce(profile: str, out: Path, seed: int, workers: int | None,
                cfg: VaicamConfig | None, progress: bool, executor,
-               extensions: bool, variant: str) -> dict[str, Any]:
-    from vaicam.experiments.argmin import load_section
+               extensions: bool, variant: str, model_seeds: int = 1) -> dict[str, Any]:
+    from vaicam.experiments.argmin import load_result, load_section
     from vaicam.io import sha256_file
 
     for stale in out.rglob(".*.tmp"):  # temporary files of a killed run (never read)
@@ -146,6 +150,11 @@ def _reproduce(profile: str, out: Path, seed: int, workers: int | None,
     ma, control, models = _variant_stages(timer, out, "", profile, seed, variant, test_dir,
                                           cfg, run_kw)
     subs, extra = ["ma", "control"], []
+    seeds_result = None
+    if model_seeds > 1:
+        seeds_result = _model_seed_stages(timer, out, profile, seed, variant, test_dir, cfg,
+                                          run_kw, model_seeds, control, models)
+        extra.append(_model_seeds_section(seeds_result))
     others: dict[str, dict[str, Any]] = {}
     if extensions:
         for other in (v for v in DATA_VARIANTS if v != variant):
@@ -161,15 +170,56 @@ def _reproduce(profile: str, out: Path, seed: int, workers: int | None,
     _log(f"this run took {time.perf_counter() - t_total:.1f} s")
     data = {"sma": out / "data" / "sma", "dma": out / "data" / "dma", "test": test_dir}
     extra += [_datasets_section(data), _models_section(models)]
-    argmin = load_section(out, {p: sha256_file(models[p] / "model.safetensors")
-                                for p in ("sma", "dma")})
+    shas = {p: sha256_file(models[p] / "model.safetensors") for p in ("sma", "dma")}
+    argmin = load_section(out, shas)
     if argmin:                        # measured by 'vaicam bench --argmin OUT'
         extra.insert(0, argmin)
     write_report(out, profile, ma, control, dict(timer.times), to_dict(cfg),
                  extra_sections=extra, variants=others, data_variant=variant,
-                 provenance=watch.provenance())
+                 provenance=watch.provenance(), argmin=load_result(out, shas))
+    if seeds_result is not None:        # beside the others in results.json
+        res = json.loads((out / "results.json").read_text())
+        res["model_seeds"] = seeds_result
+        atomic_write_json(out / "results.json", res)
     _log(f"report: {out / 'report.md'}")
     return json.loads((out / "results.json").read_text())
+
+
+def _model_seed_stages(timer: _Timer, out: Path, profile: str, seed: int, variant: str,
+                       test_dir: Path, cfg: VaicamConfig, run_kw: dict[str, Any], n: int,
+                       control: dict[str, Any], models: dict[str, Path]) -> dict[str, Any]:
+    """The other training seeds' models (``models/<layout>-train<k>``, on the run's data)
+    and Experiment II's learned controllers with each (``control-train<k>/``)."""
+    from vaicam.experiments.experiment_control import run_experiment_control
+    from vaicam.experiments.model_seeds import LEARNED, summarize
+    from vaicam.experiments.models import ensure_seeded_models, model_folder, model_is_complete
+
+    seeds = [seed, *(k for k in range(n + 1) if k != seed)][:n]
+    data = {p: out / "data" / p for p in ("sma", "dma")}
+    folders = {p: [model_folder(out, p, k, seed) for k in seeds] for p in ("sma", "dma")}
+    todo = any(not model_is_complete(f, data[p]) for p in folders for f in folders[p])
+    timer.run("train_model_seeds", not todo, lambda: ensure_seeded_models(
+        out, ("sma", "dma"), profile, cfg, seeds, seed=seed, variant=variant, **run_kw))
+    per_seed = {seed: control}
+    for i, k in enumerate(seeds[1:], start=1):
+        mk = {p: folders[p][i] for p in ("sma", "dma")}
+        stage, ctrl_json = out / f"control-train{k}", out / f"control-train{k}" / "control.json"
+        key = _inputs_key(mk, test_dir, cfg, variant)
+        timer.run(f"experiment_control_train{k}", _stage_done(stage, ctrl_json, key),
+                  lambda mk=mk, stage=stage, key=key: _mark(stage, key, run_experiment_control(
+                      mk["sma"], mk["dma"], test_dir, stage, cfg=cfg,
+                      controllers=("dfc", *LEARNED), **run_kw)))
+        per_seed[k] = json.loads(ctrl_json.read_text())
+    result = summarize(control["speeds_mps"], per_seed, cfg.safety.supervisor.enabled)
+    atomic_write_json(out / "model_seeds.json", result)
+    return result
+
+
+def _model_seeds_section(result: dict[str, Any]) -> str:
+    from vaicam.experiments.model_seeds import model_seeds_markdown
+    from vaicam.experiments.report import _LABELS
+
+    return model_seeds_markdown(result, dict(_LABELS))
 
 
 def _extensions_stage(timer: _Timer, out: Path, profile: str, seed: int, cfg: VaicamConfig,
