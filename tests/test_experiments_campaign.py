@@ -102,3 +102,21 @@ def test_same_seed_is_bit_identical_across_runs_and_worker_counts(campaign):
 
     assert strip(one) == strip(again) == strip(two)
     assert len({c["columns_sha256"] for c in one}) == 3
+
+
+def test_campaign_on_a_runs_models_of_several_seeds(campaign, tmp_path):
+    """--models-from RUN: the run's models/<layout> and models/<layout>-train<k>."""
+    from vaicam.errors import ConfigError
+
+    out, _ = campaign
+    res = run_campaign(tmp_path / "c", faults=["none"], controllers=("dfc", "vaicam_safe"),
+                       models_from=out, model_seeds=2, workers=1, progress=False)
+    assert res["models"]["vaicam_safe"] == [str(out / "models" / "dma"),
+                                            str(out / "models" / "dma-train1")]
+    assert res["summary"]["survived"] == res["summary"]["total"] == 2
+    with pytest.raises(ConfigError, match="no model"):
+        run_campaign(tmp_path / "d", faults=["none"], models_from=out, model_seeds=3,
+                     progress=False)
+    with pytest.raises(ConfigError, match="not both"):
+        run_campaign(tmp_path / "e", faults=["none"], models_from=out,
+                     sma=out / "models" / "sma", progress=False)

@@ -12,15 +12,19 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-#: Margins of test_the_papers_claims_hold_on_the_quick_profile, from measured spreads:
-#: quick profile, dataset/model seeds 0-3 (docs/reproduction.md, "The quick profile").
-#: eta at 0.5 m/s (RMSE_SMA / RMSE_DMA): 1.40 (seed 0), 1.52, 0.99, 5.90 -- the SMA's
-#: training stops early on some seeds (best epoch 0-4) and then scores like persistence,
-#: so seed 2 does not show the claim; seed 0 clears 1.15 by 0.25.
-ETA_TOP_MIN = 1.15
-#: mean RMSE DFC (paper) / mean RMSE VAICAM: 1.27 (seed 0), 1.33, 1.25, 1.23: every seed
-#: clears 1.10 by at least 0.12.
-GAIN_MIN = 1.10
+#: Margins of test_the_papers_claims_hold_on_the_quick_profile, from the quick profile
+#: run with the dataset/model seeds 5-8, which its sizes were not chosen on (they were
+#: chosen looking at seeds 0-4; docs/reproduction.md, "The quick profile"). eta =
+#: RMSE_SMA / RMSE_DMA at the two top speeds of Experiment I, seeds 5 / 6 / 7 / 8:
+#: 0.35 m/s 1.09 / 1.20 / 4.50 / 1.63, 0.5 m/s 1.28 / 1.77 / 6.08 / 2.41.
+ETA_MIN = {0.35: 1.0, 0.5: 1.15}
+#: RMSE VAICAM / RMSE DFC (paper) per speed of Experiment II, worst over the speeds:
+#: 1.000 on every one of the seeds 5-8 (VAICAM never worse than the paper's DFC). That it
+#: is *better* at most speeds held on seeds 5-7 (3, 5, 5 of 5 speeds) but not on seed 8
+#: (0 of 5: its DMA learned an action slope of 0.07 N/mm, below beta's 0.2 N/mm, so its
+#: residual never left 0): the quick profile cannot test that claim; the paper profile
+#: shows it (docs/reproduction.md).
+VAICAM_OVER_DFC_MAX = 1.02
 
 
 def _reproduce(out: Path, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -126,26 +130,52 @@ def test_killed_run_resumes_to_the_same_results(quick_run, tmp_path):
 
 
 def test_the_papers_claims_hold_on_the_quick_profile(quick_run):
-    """The scientific claims, as a test that can fail (quick profile, seed 0).
+    """The scientific claims, per speed where the paper makes them, as a test that can
+    fail (quick profile, seed 0), with margins that held on every one of the seeds 5-8
+    (the constants' comments):
 
-    1. The DMA beats the SMA at the top speed (Experiment I): eta = RMSE_SMA / RMSE_DMA at
-       0.5 m/s must be at least ETA_TOP_MIN.
-    2. VAICAM beats the paper's DFC on average (Experiment II): mean RMSE of the DFC
-       (paper) over the speeds / mean RMSE of VAICAM must be at least GAIN_MIN.
+    1. The DMA beats the SMA at the top speeds (Experiment I): eta = RMSE_SMA / RMSE_DMA
+       above ETA_MIN at each of the two top speeds.
+    2. The paper's VAICAM is never worse than the paper's DFC (Experiment II), at any
+       speed (RMSE ratio at most VAICAM_OVER_DFC_MAX).
 
-    The margins come from the spreads measured over seeds 0-3 of the quick profile (the
-    constants' comments). Claim 2 held for every seed; claim 1 for three of four -- a
-    different seed of this small profile may not show it, the paper profile does
-    (eta = 9.3 at 0.5 m/s). Both fail when a change breaks what the claims rest on:
-    the DMA's speed input, the model's action slope, the optimizer's use of it.
+    They fail when a change breaks what the claims rest on: the DMA's speed input, the
+    model's action slope, the optimizer's use of it, the paper's form of VAICAM.
     """
     out, _ = quick_run
     res = json.loads((out / "results.json").read_text())
     ma, control = res["ma"], res["control"]
-    assert ma["speeds_mps"][-1] == 0.5 and ma["eta"][-1] >= ETA_TOP_MIN, ma["eta"]
+    eta = dict(zip(ma["speeds_mps"], ma["eta"], strict=True))
+    for v, low in ETA_MIN.items():
+        assert eta[v] > low, (v, ma["eta"])
     dfc, vaicam = control["rmse_n"]["dfc"], control["rmse_n"]["vaicam"]
-    gain = (sum(dfc) / len(dfc)) / (sum(vaicam) / len(vaicam))
-    assert gain >= GAIN_MIN, (gain, control["eta_dfc"])
+    worst = max(b / a for a, b in zip(dfc, vaicam, strict=True))
+    assert worst <= VAICAM_OVER_DFC_MAX, (worst, control["eta_dfc"])
+
+
+def test_the_supervised_rows_are_reported_and_meet_the_acceptance_rule_on_tuning_lines(
+        quick_run):
+    """Experiment II reports the supervised rows beside the paper's with the per-check
+    counts per cell and the acceptance column; on tuning lines (seed 1000, never test
+    lines) the quick models' supervised controllers are at most 5 % worse than their DFC
+    on every surface (measured: at most 1.033 at 0.05 / 0.3 / 0.5 m/s, 2 s lines)."""
+    from vaicam.experiments.supervision import ACCEPT_MAX, run_acceptance
+
+    out, _ = quick_run
+    control = json.loads((out / "results.json").read_text())["control"]
+    n = len(control["speeds_mps"])
+    assert set(control["acceptance"]) == {"oracle_safe", "vaicam_safe"}
+    for name in ("oracle_safe", "vaicam_safe"):
+        assert len(control["faults_detected"][name]) == n
+        assert len(control["acceptance"][name]["ratio"]) == n
+    assert control["faults_detected"]["oracle"] == [{}] * n      # no supervisor: no checks
+    report = (out / "report.md").read_text()
+    assert "Acceptance rule" in report and "checks fired" in report
+    result = run_acceptance({p: out / "models" / p for p in ("sma", "dma")},
+                            speeds=(0.05, 0.3, 0.5), max_duration_s=2.0, workers=2)
+    assert result["not_completed"] == 0 and result["invariant_violations"] == 0
+    worst = max(a["max"] for acc in result["acceptance"].values() for a in acc.values())
+    assert worst <= ACCEPT_MAX, result["acceptance"]
 
 
 def test_argmin_agreement_on_the_quick_run(quick_run, tmp_path):

@@ -224,7 +224,8 @@ def cmd_faults(args: argparse.Namespace) -> int:
                           dma=args.dma, workers=args.workers, faults=faults,
                           controllers=args.controllers, progress=not args.no_progress,
                           epochs=args.epochs, cfg=cfg, model_seeds=args.model_seeds,
-                          chatter_response=args.chatter_response)
+                          chatter_response=args.chatter_response,
+                          models_from=args.models_from)
     s = result["summary"]
     print(f"fault campaign: {s['survived']}/{s['total']} cases survived, peak force "
           f"{fmt_value(s['peak_force_n'])} N ({s['peak_case']}), slowest time to "
@@ -448,6 +449,10 @@ def _add_faults(sub) -> None:
                                             "into OUT/models)")
     f.add_argument("--dma", type=Path, help="DMA model folder (default: train a quick one)")
     f.add_argument("--epochs", type=int, help="epochs for models trained here")
+    f.add_argument("--models-from", type=Path, dest="models_from",
+                   help="a 'vaicam reproduce' run whose models to use (its models/sma, "
+                        "models/dma and, with --model-seeds N, the models/<layout>-train<k> "
+                        "of 'reproduce --model-seeds N') instead of training quick ones")
     f.add_argument("--controllers", type=_campaign_controllers, default=list(CONTROLLERS),
                    help="comma-separated subset of " + ",".join(ALLOWED) + " (default "
                         + ",".join(CONTROLLERS) + ": the supervised ORACLE and VAICAM)")

@@ -15,6 +15,9 @@ Action
     ``[r]``, the z residual [m] in ``[-rho, rho]`` (``cfg.optimizer.rho_m``, 3 mm)
     added to the DFC output: ``z_cmd = x_f + r`` (what Algorithm 1's optimizer
     chooses in VAICAM). Use ``gymnasium.wrappers.RescaleAction`` for [-1, 1].
+    The safety supervisor stays on (``cfg.safety.supervisor``): it hands the
+    residual in over ``handover_s`` after contact (``w r``, w rising from 0 to 1,
+    during the settle phase) and drops it to the DFC where it rejects it.
 Observation
     ``(z, zdot, v, f_z, f_ref, x_f)``: the DMA state (tip height [m], vertical
     velocity [m/s], tangential speed [m/s], measured normal force [N]), the force

@@ -192,7 +192,8 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
                  workers: int | None = None, faults: Sequence[str] | None = None,
                  controllers: Sequence[str] = CONTROLLERS, progress: bool = True,
                  epochs: int | None = None, cfg=None, model_seeds: int = 1,
-                 chatter_response: str = "fallback") -> dict[str, Any]:
+                 chatter_response: str = "fallback",
+                 models_from: str | Path | None = None) -> dict[str, Any]:
     """Run the fault campaign and write ``OUT/faults.json`` and ``OUT/faults.md``.
 
     Args:
@@ -209,6 +210,9 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
         model_seeds: training seeds of the learned controllers' models (trained here;
             with ``sma``/``dma`` given it must be 1).
         chatter_response: ``safety.supervisor.chatter_response`` of every case.
+        models_from: a ``vaicam reproduce`` run whose models to use (``models/sma``,
+            ``models/dma`` and, for ``model_seeds`` > 1, ``models/<layout>-train<k>`` as
+            ``reproduce --model-seeds`` writes them) instead of training quick ones.
     """
     from vaicam.config import override, to_dict
     from vaicam.io import atomic_write_json, atomic_write_text, output_folder
@@ -217,17 +221,20 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
     specs = _validate(profile, seeds, model_seeds, controllers, faults, chatter_response)
     if model_seeds > 1 and (sma is not None or dma is not None):
         raise ConfigError("--model-seeds > 1 trains one model per seed: leave out --sma/--dma")
+    if models_from is not None and (sma is not None or dma is not None):
+        raise ConfigError("give --models-from or --sma/--dma, not both")
     from vaicam.ma.checkpoint import load_checkpoint
 
     for layout, d in (("sma", sma), ("dma", dma)):
         if d is not None:
             load_checkpoint(d, expected_layout=layout)     # before the folder exists
+    run_models = _run_models(models_from, model_seeds) if models_from is not None else None
     base = override(cfg or default_config(), "safety",
                     supervisor={"chatter_response": chatter_response})
     with output_folder(out) as out:
         t0 = time.perf_counter()
         model_of = _campaign_models(out, controllers, profile, cfg, sma, dma, workers,
-                                    progress, epochs, model_seeds)
+                                    progress, epochs, model_seeds, run_models)
         tasks = [(spec, ctrl, seed, to_dict(_episode_cfg(profile, ctrl, seed, base)),
                   str(mdir) if mdir else "", k)
                  for spec in specs for ctrl in controllers for seed in range(seeds)
@@ -247,11 +254,32 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
     return result
 
 
+def _run_models(run: str | Path, model_seeds: int) -> dict[str, list[Path]]:
+    """The models of a ``vaicam reproduce`` run, one per training seed (checked to load)."""
+    from vaicam.experiments.models import model_folder
+    from vaicam.ma.checkpoint import load_checkpoint
+
+    out = {}
+    for layout in ("sma", "dma"):
+        out[layout] = [model_folder(Path(run), layout, k) for k in range(model_seeds)]
+        for d in out[layout]:
+            if not (d / "model.json").is_file():
+                raise ConfigError(f"--models-from {run}: no model {d} (run 'vaicam reproduce "
+                                  f"--model-seeds {model_seeds}' there first)")
+            load_checkpoint(d, expected_layout=layout)
+    return out
+
+
 def _campaign_models(out: Path, controllers, profile, cfg, sma, dma, workers, progress,
-                     epochs, model_seeds) -> dict[str, list]:
+                     epochs, model_seeds, run_models=None) -> dict[str, list]:
     """Model folders per controller (the DFC: one empty entry)."""
     model_of: dict[str, list] = {"dfc": [None]}
     if not any(c != "dfc" for c in controllers):
+        return model_of
+    if run_models is not None:
+        for c in controllers:
+            if c != "dfc":
+                model_of[c] = run_models[layout_of(c)]
         return model_of
     from vaicam.experiments.models import ensure_seeded_models
 
