@@ -19,14 +19,15 @@ from vaicam.version import __version__
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from vaicam.config import to_dict
-    from vaicam.control.builders import make_residual_controller
+    from vaicam.control.builders import make_residual_controller, supervised_config
     from vaicam.data.episodes import write_episode
     from vaicam.experiments.palette import label_of_controller
     from vaicam.experiments.plots import plot_episode
     from vaicam.io import atomic_write_json, output_folder
     from vaicam.rollout.episode import run_episode
 
-    cfg = resolve_config(args)
+    # the supervision the controller's row asks for (config.json records what ran)
+    cfg = supervised_config(resolve_config(args))
     _check_model_flag(cfg, args.model)
     optimizer, layout = make_residual_controller(cfg, args.model)   # before the folder
     with output_folder(args.out) as out:    # removed again if the episode fails

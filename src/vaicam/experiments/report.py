@@ -81,7 +81,7 @@ PAPER_CONTROL = MappingProxyType({
 #: Controllers of the paper, in table order.
 PAPER_CONTROLLERS = ("dfc", "oracle", "vaicam")
 #: Column order of the controllers of our tables; others follow in the order given.
-TABLE_ORDER = ("dfc", "dfc_tuned", "oracle", "vaicam")
+TABLE_ORDER = ("dfc", "dfc_tuned", "oracle", "vaicam", "oracle_safe", "vaicam_safe")
 #: The controller η is taken against when none is named (if it was run).
 ETA_REFERENCE = "vaicam"
 #: ``data_variant`` of results whose controllers use no learned model.
@@ -640,6 +640,20 @@ def _true_force_table(control: Mapping[str, Any], ctrls: Sequence[str]) -> str:
             f"periods: {note}):\n\n" + _md_table(header, rows))
 
 
+def supervision_part(control: Mapping[str, Any]) -> str:
+    """The supervised controllers of Experiment II: the acceptance ratio against their
+    fallback DFC, the fallback share and the per-check counts per speed (empty when no
+    supervised controller ran)."""
+    from vaicam.experiments.supervision import supervision_markdown
+
+    if not control.get("acceptance"):
+        return ""
+    return supervision_markdown(control["speeds_mps"], control["acceptance"],
+                                control.get("faults_detected", {}),
+                                control.get("fallback_fraction_per_speed", {}),
+                                {c: _label(c, control.get("labels")) for c in control["rmse_n"]})
+
+
 def control_caption(control: Mapping[str, Any], caveat: bool = True) -> str:
     """What the Experiment II table shows, in words (both DFCs, η and its reference, the
     rule, the variant); ``caveat``: the smoke-test warning of a test set that is not the
@@ -655,6 +669,10 @@ def control_caption(control: Mapping[str, Any], caveat: bool = True) -> str:
     if "dfc_tuned" in names:
         bits.append("DFC tuned = the same PI law with gains from `vaicam tune-dfc` on the "
                     "DMA training plans (never a test line)")
+    if any(c in names for c in ("oracle_safe", "vaicam_safe")):
+        bits.append("ORACLE and VAICAM = the paper's controllers as the paper runs them, "
+                    "without a supervisor; (supervised) = the same with vaicam's safety "
+                    "supervisor (`oracle_safe`, `vaicam_safe`)")
     ref = _eta_reference_of(control)
     if ref is not None and _eta_table(control):
         r = _label(ref, labels)
@@ -1078,7 +1096,9 @@ def _control_part(out: Path, control: Mapping[str, Any] | None, figures: bool = 
     if control is None:
         return "Not run.\n"
     trace_fig = f"fig_force_tracking_{TRACE_SPEED_MPS:.2f}.png"
+    sup = supervision_part(control)
     return (control_caption(control, caveat=False) + control_table_markdown(control) + "\n"
+            + (sup + "\n" if sup else "")
             + (_figure_links(out, [("fig_control_rmse_vs_speed.png", "control RMSE vs speed"),
                                    (trace_fig, "force tracking at 0.20 m/s")])
                + figure_notes(out, control) if figures else ""))
@@ -1097,7 +1117,8 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
                  config: Mapping[str, Any], extra_sections: Sequence[str] | None = None,
                  variants: Mapping[str, Mapping[str, Any]] | None = None,
                  data_variant: str | None = None,
-                 provenance: Mapping[str, Any] | None = None) -> None:
+                 provenance: Mapping[str, Any] | None = None,
+                 argmin: Mapping[str, Any] | None = None) -> None:
     """Write ``report.md`` and ``results.json`` for a finished run.
 
     Args:
@@ -1113,6 +1134,8 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
         data_variant: The main run's training-data variant.
         provenance: :func:`vaicam.provenance.collect` of the run (None: collected now,
             without a start time).
+        argmin: the run's ``vaicam bench --argmin`` result (``argmin.json``) when it was
+            measured on the run's models (the differences section quotes it).
     """
     from vaicam.experiments.report_text import (
         differences_section,
@@ -1138,7 +1161,7 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
     if caveat:
         parts.append(caveat)
     parts += [headline_section(ma, control, config),
-             differences_section(config, control, variant)]
+             differences_section(config, control, variant, argmin)]
     parts.append("## Experiment I: model approximators (the paper's "
                  f"{PAPER_NAMES['table_ma']} and {PAPER_NAMES['fig_ma']})\n")
     parts.append(_ma_part(out, ma))
