@@ -62,3 +62,34 @@ def test_cli_tune_dfc_rejects_bad_grids_and_durations(tmp_path, capsys):
     assert cli.main(["tune-dfc", "--out", str(out), "--grid", "speed=1"]) == 2
     assert "unknown gain 'speed'" in capsys.readouterr().err
     assert cli.main(["tune-dfc", "--out", str(out), "--max-duration", "-1"]) == 2
+
+
+# The rule on a reduced set (the first plans, shortened; three integral gains around the
+# documented choice, both kp): it must still pick the gains the config holds for each
+# plant profile, which the full runs of docs/dfc_tuned.md chose (a changed plant or loop
+# that moves the choice fails here).
+REDUCED = {"ideal": {"max_plans": 10, "max_duration_s": 3.0, "ki": (0.256, 0.512, 1.024)},
+           "fci": {"max_plans": 6, "max_duration_s": 6.0, "ki": (0.064, 0.128, 0.256)}}
+
+
+@pytest.mark.parametrize("hardware", sorted(REDUCED))
+def test_the_rule_still_picks_the_configured_gains(hardware):
+    from vaicam.config import dfc_tuned_section, override
+    from vaicam.experiments.tune_dfc import tune_dfc
+
+    r = REDUCED[hardware]
+    cfg = override(default_config(), "plant", hardware=hardware)
+    rep = tune_dfc("paper", 0, {"kp_mpn": (1e-6, 1e-4), "ki_mpns": r["ki"]}, cfg,
+                   r["max_duration_s"], workers=2, max_plans=r["max_plans"])
+    section = getattr(cfg, dfc_tuned_section(hardware))
+    assert rep["plant_hardware"] == hardware and len(rep["plans"]) == r["max_plans"]
+    assert rep["chosen_gains"] == {"kp_mpn": section.kp_mpn, "ki_mpns": section.ki_mpns}
+    assert rep["best"]["gains"]["ki_mpns"] == 2 * section.ki_mpns      # the gain margin
+
+
+def test_dfc_tuned_takes_the_gains_of_the_plant_it_runs_on():
+    cfg = from_dict({"episode": {"controller": "dfc_tuned"}, "plant": {"hardware": "fci"}})
+    d = dfc_config_for(cfg)
+    assert (d.kp_mpn, d.ki_mpns) == (cfg.dfc_tuned_fci.kp_mpn, cfg.dfc_tuned_fci.ki_mpns)
+    assert d.ki_mpns != cfg.dfc_tuned.ki_mpns
+    assert dfc_config_for(from_dict({"plant": {"hardware": "fci"}})) == cfg.dfc  # paper's DFC

@@ -46,7 +46,8 @@ UNCOMPILED = sorted({*(f"{n}/nominal" for n in CONTROLLERS),
                      *(f"vaicam/fault:{k}" for k in FAULT_KINDS),
                      "vaicam/encoder", "vaicam/pad_mu", "dfc/critical_damping",
                      "vaicam_plus/lookahead", "perfect/horizon", "dfc/exploration",
-                     "oracle/setpoint_beta", "vaicam/chatter_fallback", "plugin/nominal"})
+                     "oracle/setpoint_beta", "vaicam/chatter_fallback", "plugin/nominal",
+                     "vaicam/fci", "dfc/fci_abort", "dfc/wavy"})
 
 
 def test_the_cases_cover_every_registry_row_and_fault_kind():
@@ -88,6 +89,11 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
               "vaicam/chatter_fallback", *(f"vaicam/fault:{f}" for f in FAULT_KINDS)):
         assert compiled[k]["columns"] != base, k
     assert compiled["dfc/exploration"]["columns"] != compiled["dfc/nominal"]["columns"]
+    assert compiled["vaicam/fci"]["columns"] != base
+    assert compiled["vaicam/fci"]["metrics"]["lost_cycles"] > 0
+    assert compiled["dfc_tuned/fci_tuned"]["columns"] != compiled["dfc_tuned/nominal"]["columns"]
+    assert compiled["dfc/fci_abort"]["metrics"]["status"] == "communication_constraints_violation"
+    assert compiled["dfc/wavy"]["columns"] != compiled["dfc/nominal"]["columns"]
     assert compiled["vaicam/fault:nan_model"]["metrics"]["fallback_steps"] > 0
 
 

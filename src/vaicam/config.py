@@ -55,6 +55,10 @@ def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
 ENCODER_RESOLUTION_RAD = 2.0 * math.pi / 2**19
 ENCODER_NOISE_STD_RAD = ENCODER_RESOLUTION_RAD / math.sqrt(12.0)
 
+#: Plant profiles (``plant.hardware``): the paper's idealised plant and a Panda through
+#: libfranka's FCI with a Bota F/T sensor (docs/design.md section 23).
+HARDWARE_PROFILES = ("ideal", "fci")
+
 
 @dataclass(frozen=True)
 class PlantConfig:
@@ -94,6 +98,43 @@ class PlantConfig:
     encoder_noise_std_rad: float = _f(ENCODER_NOISE_STD_RAD, lo=0.0, hi=0.01,
                                       doc="Gaussian noise on each joint angle, on top of the "
                                           "quantisation")
+    hardware: str = _f("ideal", choices=HARDWARE_PROFILES,
+                       doc="plant profile: 'ideal' (the paper's reproduction: the torque acts "
+                           "in the period it is computed, the F/T reading is one sample old "
+                           "and unfiltered, no command is lost) or 'fci' (a Panda through "
+                           "libfranka with a Bota F/T sensor: the fci_* and ft_sensor_* "
+                           "fields below; docs/design.md section 23)")
+    fci_command_delay_periods: int = _f(1, lo=0, hi=1,
+                                        doc="[periods] 'fci': the torque computed from the state "
+                                            "of period k acts from the next tick on (libfranka "
+                                            "docs, control loop); 0 = in the same period")
+    fci_torque_cutoff_hz: float = _f(100.0, lo=1.0, hi=1000.0,
+                                     doc="[Hz] 'fci': libfranka's first-order low-pass on the "
+                                         "commanded torques (kDefaultCutoffFrequency, "
+                                         "lowpass_filter.h); 1000 (kMaxCutoffFrequency) = off")
+    fci_lost_cycle_rate: float = _f(0.02, lo=0.0, hi=0.99,
+                                    doc="'fci': share of periods whose command does not reach "
+                                        "the robot, which keeps the last one it received "
+                                        "(~2 % expected on a Panda: franka_ros issue #322); "
+                                        "seeded per episode")
+    fci_lost_cycles_abort: int = _f(20, lo=1, hi=1000,
+                                    doc="'fci': this many lost commands in a row stop the "
+                                        "robot (communication_constraints_violation, SPEC.md "
+                                        "section 9); the episode ends")
+    ft_sensor_latency_s: float = _f(0.001, lo=0.0, hi=0.01,
+                                    doc="[s] 'fci': transport latency of the F/T sample beyond "
+                                        "the one-period structure of the plant, rounded up to "
+                                        "whole periods (EtherCAT at 1 kHz: one cycle)")
+    ft_sensor_fir_taps: int = _f(2, lo=1, hi=4,
+                                 doc="'fci': the F/T sensor's internal low-pass as a moving "
+                                     "average of this many 1 kHz samples (2: -3 dB at 250 Hz, "
+                                     "the Bota sensor's 252 Hz FIR cutoff at 1 kHz; 1 = off)")
+    table_waviness_amp_m: float = _f(0.0, lo=0.0, hi=0.005,
+                                     doc="[m] optional (any profile, off by default): the table "
+                                         "height varies along y as amp sin(2 pi y / "
+                                         "wavelength); the contact normal stays vertical")
+    table_waviness_wavelength_m: float = _f(0.2, lo=0.01, hi=10.0,
+                                            doc="[m] wavelength of the table waviness")
 
 
 
@@ -139,6 +180,28 @@ class DFCTunedConfig:
     kp_mpn: float = _f(1e-6, lo=0.0, hi=1e-2, doc="proportional gain [m/N] (tuned)")
     ki_mpns: float = _f(0.256, lo=0.0, hi=10.0, doc="integral gain [m/(N s)] (tuned: 128 x "
                                                          "the paper's, time constant ~2.3 ms)")
+
+
+@dataclass(frozen=True)
+class DFCTunedFciConfig:
+    """The ``dfc_tuned`` gains on the ``fci`` plant (``plant.hardware = "fci"``): the same
+    rule as :class:`DFCTunedConfig` (``vaicam tune-dfc --plant fci``: DMA training plans
+    only, gain margin 2), on that plant (docs/dfc_tuned.md)."""
+
+    kp_mpn: float = _f(1e-4, lo=0.0, hi=1e-2, doc="proportional gain [m/N] (tuned on the "
+                                                   "fci plant)")
+    ki_mpns: float = _f(0.064, lo=0.0, hi=10.0, doc="integral gain [m/(N s)] (tuned on the "
+                                                         "fci plant: 32 x the paper's, time "
+                                                         "constant ~9 ms)")
+
+
+#: The config section of the ``dfc_tuned`` gains per plant profile (``plant.hardware``).
+DFC_TUNED_SECTIONS = {"ideal": "dfc_tuned", "fci": "dfc_tuned_fci"}
+
+
+def dfc_tuned_section(hardware: str) -> str:
+    """The section holding the ``dfc_tuned`` gains tuned for plant profile ``hardware``."""
+    return DFC_TUNED_SECTIONS[hardware]
 
 
 @dataclass(frozen=True)
@@ -417,6 +480,7 @@ class VaicamConfig:
     impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
     dfc: DFCConfig = field(default_factory=DFCConfig)
     dfc_tuned: DFCTunedConfig = field(default_factory=DFCTunedConfig)
+    dfc_tuned_fci: DFCTunedFciConfig = field(default_factory=DFCTunedFciConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     optimizer_plus: OptimizerPlusConfig = field(default_factory=OptimizerPlusConfig)

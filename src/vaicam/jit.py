@@ -66,6 +66,7 @@ LAW_MODULES = (
     "vaicam.control.optimizer",
     "vaicam.control.hybrid",
     "vaicam.ma.forward",
+    "vaicam.plant.fci",
     "vaicam.plant.sensor",
     "vaicam.rollout.loop",
 )

@@ -22,7 +22,7 @@ import dataclasses
 
 import numpy as np
 
-from vaicam.config import DFCConfig, VaicamConfig
+from vaicam.config import DFCConfig, VaicamConfig, dfc_tuned_section
 from vaicam.jit import law, slots
 from vaicam.registry import controller_info
 
@@ -59,10 +59,14 @@ def dfc_reset(s, z_ref):
 def dfc_config_for(cfg: VaicamConfig) -> DFCConfig:
     """The DFC section ``cfg.episode.controller`` runs with: ``cfg.dfc``, with the PI
     gains of the section its registry row names (``dfc_gains``: ``dfc_tuned`` for the
-    tuned DFC); approach, contact and anti-windup settings always from ``cfg.dfc``."""
+    tuned DFC, whose gains come from the section of the plant profile it runs on,
+    :func:`vaicam.config.dfc_tuned_section`); approach, contact and anti-windup settings
+    always from ``cfg.dfc``."""
     section = controller_info(cfg.episode.controller).dfc_gains
     if section == "dfc":
         return cfg.dfc
+    if section == "dfc_tuned":
+        section = dfc_tuned_section(cfg.plant.hardware)
     gains = getattr(cfg, section)
     return dataclasses.replace(cfg.dfc, kp_mpn=gains.kp_mpn, ki_mpns=gains.ki_mpns)
 

@@ -201,6 +201,7 @@ class ForceTrackingEnv(gym.Env):
         self.z0 = z0
         self._n_max = n_steps_upper_bound(cfg, self.pos_ref, dt)
         self._noise = plant.noise_block(self._n_max)
+        self._lost = plant.lost_block(self._n_max)     # the fci plant's lost cycles
         self._pos_xy[:] = (x0, y0)
         self._vel_xy[:] = 0.0
         self._f_hold = self.f_ref_fn(0.0)
@@ -259,7 +260,9 @@ class ForceTrackingEnv(gym.Env):
                              minv_jac_t=st.minv_jac_t)
         if cmd.stopped is not None and self.status == "completed":
             self.status = f"{cmd.stopped}_stop"  # force_limit / workspace / sensor_fault
-        self.plant.actuate(cmd.tau_nm)
+        self.plant.actuate(cmd.tau_nm, self._lost[self._k])
+        if self.plant.aborted and self.status == "completed":
+            self.status = "communication_constraints_violation"
         if self._log is not None:
             self._log.record(self._k, self._t, self.plant, true_tangential_speed(st), self._f_ref,
                              self.ctrl.cycle, self._phase, cmd.tau_nm)
@@ -267,6 +270,8 @@ class ForceTrackingEnv(gym.Env):
 
     def _advance(self) -> str | None:
         self._k += 1
+        if self.plant.aborted:            # the robot stopped itself (fci): the episode ends
+            return "stop"
         end = self._sense()
         if end is None and self._phase == STOP:
             return "stop"

@@ -61,6 +61,14 @@ FEATURES = {
                                                      "spread_weight": 0.5}}),
     "exploration": ("dfc", {"episode": {"exploration_m": 0.002}}),
     "static": ("vaicam", {"episode": {"speed_mps": 0.0, "static_duration_s": 0.2}}),
+    # the fci plant (issue 21): the command path, lost cycles, the F/T sensor's latency
+    # and filter; its abort after too many lost cycles in a row; the wavy table
+    "fci": ("vaicam", {"plant": {"hardware": "fci"}}),
+    "fci_tuned": ("dfc_tuned", {"plant": {"hardware": "fci"}}),
+    "fci_abort": ("dfc", {"plant": {"hardware": "fci", "fci_lost_cycle_rate": 0.6,
+                                    "fci_lost_cycles_abort": 4}}),
+    "wavy": ("dfc", {"plant": {"table_waviness_amp_m": 0.0005,
+                               "table_waviness_wavelength_m": 0.02}}),
 }
 PLUGIN = "examples/my_controller.py:SpeedScheduledFF"
 

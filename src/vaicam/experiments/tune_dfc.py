@@ -29,7 +29,11 @@ Rule (documented in docs/dfc_tuned.md):
    ``K_d,z ki dt``, with one period of sensor latency).
 
 The result (every grid point, the chosen gains) is written as JSON; the chosen
-gains are the defaults of ``DFCTunedConfig``.
+gains are the defaults of the ``dfc_tuned`` section of the plant profile the search ran
+on (``plant.hardware``: ``DFCTunedConfig`` for ``ideal``, ``DFCTunedFciConfig`` for
+``fci``; :func:`vaicam.config.dfc_tuned_section`), and
+``tests/test_experiments_tune_dfc.py`` reruns the rule on a reduced set to check that
+it still picks them.
 """
 
 from __future__ import annotations
@@ -50,15 +54,19 @@ def default_grid(ki_paper_mpns: float) -> dict[str, tuple[float, ...]]:
     return {"kp_mpn": KP_VALUES, "ki_mpns": tuple(f * ki_paper_mpns for f in KI_FACTORS)}
 
 
-def training_plans(profile: str, seed: int, max_duration_s: float | None):
+def training_plans(profile: str, seed: int, max_duration_s: float | None,
+                   max_plans: int | None = None):
     """The DMA protocol's training plans (paper data variant), each motion shortened
-    to at most ``max_duration_s`` (None: as planned)."""
+    to at most ``max_duration_s`` (None: as planned); the first ``max_plans`` of them
+    (None: all; a reduced check of the rule)."""
     from vaicam.data.protocols import EpisodePlan, plan_protocol
     from vaicam.errors import ConfigError
 
     if max_duration_s is not None and not (math.isfinite(max_duration_s) and max_duration_s > 0):
         raise ConfigError(f"max_duration_s must be > 0, got {max_duration_s!r}")
     plans = [p for p in plan_protocol("dma", profile, seed, "paper") if p.split == "train"]
+    if max_plans is not None:
+        plans = plans[:max_plans]
     if max_duration_s is None:
         return plans
     return [EpisodePlan(p.name, p.split, p.motion, p.seed,
@@ -67,13 +75,15 @@ def training_plans(profile: str, seed: int, max_duration_s: float | None):
 
 
 def _episode(task: tuple[dict, dict, dict]) -> dict[str, Any]:
-    """One (gains, plan) episode of ``dfc_tuned``; top level for a process pool."""
-    from vaicam.config import default_config, from_dict
+    """One (gains, plan) episode of ``dfc_tuned`` (its gains in the section of the plant
+    profile it runs on); top level for a process pool."""
+    from vaicam.config import default_config, dfc_tuned_section, from_dict
     from vaicam.data.protocols import EpisodePlan
     from vaicam.rollout.plans import run_plan
 
     cfg_d, gains, plan_d = task
-    cfg = from_dict({**cfg_d, "dfc_tuned": {**cfg_d.get("dfc_tuned", {}), **gains}},
+    section = dfc_tuned_section(cfg_d["plant"]["hardware"])
+    cfg = from_dict({**cfg_d, section: {**cfg_d.get(section, {}), **gains}},
                     default_config())
     m = run_plan(EpisodePlan.from_dict(plan_d), cfg, controller="dfc_tuned").metrics
     return {"rmse_n": m["rmse_n"], "rmse_true_n": m["rmse_true_n"], "status": m["status"],
@@ -131,7 +141,8 @@ def choose(rows: list[dict[str, Any]], margin: float) -> tuple[dict, dict]:
 
 def tune_dfc(profile: str = "paper", seed: int = 0, grid: dict | None = None, cfg=None,
              max_duration_s: float | None = 10.0, workers: int | None = None,
-             progress: bool = False, margin: float = GAIN_MARGIN) -> dict[str, Any]:
+             progress: bool = False, margin: float = GAIN_MARGIN,
+             max_plans: int | None = None) -> dict[str, Any]:
     """Grid-search the ``dfc_tuned`` PI gains on the DMA training plans; returns the report.
 
     Args:
@@ -141,8 +152,9 @@ def tune_dfc(profile: str = "paper", seed: int = 0, grid: dict | None = None, cf
         max_duration_s: shorten each plan's motion to at most this long (None: as planned).
         workers: worker processes (None: all cores).
         margin: the gain margin of the rule (module docstring).
+        max_plans: only the first this many training plans (None: all; a reduced check).
     """
-    from vaicam.config import default_config, to_dict
+    from vaicam.config import default_config, dfc_tuned_section, to_dict
     from vaicam.errors import ConfigError
     from vaicam.runner import run_tasks
 
@@ -151,7 +163,7 @@ def tune_dfc(profile: str = "paper", seed: int = 0, grid: dict | None = None, cf
     _check_grid(grid)
     if not (math.isfinite(margin) and margin >= 1.0):
         raise ConfigError(f"tune-dfc: margin must be >= 1, got {margin!r}")
-    plans = training_plans(profile, seed, max_duration_s)
+    plans = training_plans(profile, seed, max_duration_s, max_plans)
     combos = [{"kp_mpn": float(kp), "ki_mpns": float(ki)}
               for kp, ki in itertools.product(grid["kp_mpn"], grid["ki_mpns"])]
     cfg_d = to_dict(base)
@@ -161,6 +173,8 @@ def tune_dfc(profile: str = "paper", seed: int = 0, grid: dict | None = None, cf
     rows = _rows(combos, out, len(plans))
     best, chosen = choose(rows, margin)
     return {"protocol": "dma", "data_variant": "paper", "profile": profile, "seed": seed,
+            "plant_hardware": base.plant.hardware,
+            "section": dfc_tuned_section(base.plant.hardware),
             "split": "train", "plans": [p.name for p in plans], "max_duration_s": max_duration_s,
             "grid": {k: [float(v) for v in vs] for k, vs in grid.items()},
             "paper_gains": {"kp_mpn": base.dfc.kp_mpn, "ki_mpns": base.dfc.ki_mpns},

@@ -8,6 +8,13 @@ of step k-1 (one-sample sensor latency, as on the real robot). The arithmetic of
 is in the laws of :mod:`vaicam.plant.sensor` (the closed loop calls them directly);
 their state is :attr:`Plant.ps` (parameters :attr:`Plant.pp`).
 
+The ``fci`` profile (``plant.hardware``, docs/design.md section 23) adds the F/T
+sensor's filter and latency (:func:`vaicam.plant.sensor.sense`) and the FCI's command
+path (:mod:`vaicam.plant.fci`: the torque acts one tick later, through libfranka's
+low-pass; seeded lost cycles, the abort after too many in a row). Optional on any
+profile: a wavy table (``plant.table_waviness_*``), its height moved under the tip
+before every ``mj_step1`` like a varying stiffness.
+
 Surfaces (``plant.surface``, :mod:`vaicam.surfaces`): the table is one
 geom. For a surface with explicit stiffness, its solref is rewritten before
 every ``mj_step1`` from the stiffness profile at the tip's predicted y; for a
@@ -27,7 +34,8 @@ import numpy as np
 from vaicam.config import PlantConfig
 from vaicam.errors import ConfigError
 from vaicam.plant import panda_model as pm
-from vaicam.plant.sensor import PL_P, PL_S, encode, friction, sense
+from vaicam.plant.fci import FCI_P, FCI_S, fci_command
+from vaicam.plant.sensor import FT_RING, PL_P, PL_S, encode, friction, sense
 from vaicam.plant.surface_profile import (
     PROFILE_STEP_M,
     PROFILE_Y_MIN_M,
@@ -116,6 +124,7 @@ class Plant:
         self.mu_profile = (np.array(self.surface_profile.mu, dtype=np.float64)
                            if self._mu_varies else np.zeros(2))
         self._setup_encoder(cfg, seed)
+        self._setup_hardware(cfg, seed)
         self._bind_views()
 
     def _setup_encoder(self, cfg: PlantConfig, seed: int) -> None:
@@ -136,6 +145,61 @@ class Plant:
         s.tip_pos_meas_m = ps[PL_S.pos_meas:PL_S.pos_meas + 3]
         s.tip_twist_meas = ps[PL_S.twist_meas:PL_S.twist_meas + 6]
         self._enc_rng = np.random.default_rng([seed, 0xEC])
+
+    def _setup_hardware(self, cfg: PlantConfig, seed: int) -> None:
+        """The ``fci`` profile's sensor and command path (``plant.fci_*``, ``plant.ft_sensor_*``)
+        and the optional table waviness (``plant.table_waviness_*``)."""
+        self.fci = cfg.hardware == "fci"
+        #: The robot stopped itself (too many lost cycles in a row, ``fci`` only).
+        self.aborted = False
+        self._lost_rate = cfg.fci_lost_cycle_rate if self.fci else 0.0
+        self._lost_rng = np.random.default_rng([seed, 0xFC1])
+        if self.fci:
+            pp = self.pp
+            lat = int(math.ceil(cfg.ft_sensor_latency_s / self.dt - 1e-9))
+            if lat + cfg.ft_sensor_fir_taps > FT_RING:
+                raise ConfigError(f"plant.ft_sensor_latency_s: at most {FT_RING - cfg.ft_sensor_fir_taps}"
+                                  f" periods of latency with {cfg.ft_sensor_fir_taps} FIR taps")
+            pp[PL_P.ft_taps] = float(cfg.ft_sensor_fir_taps)
+            pp[PL_P.ft_lat] = float(lat)
+            fp = pp[PL_P.fci:PL_P.fci + FCI_P.N]
+            fp[FCI_P.on] = 1.0
+            fp[FCI_P.gain] = (1.0 if cfg.fci_torque_cutoff_hz >= 1000.0
+                              else self.dt / (self.dt + 1.0 / (2.0 * math.pi
+                                                               * cfg.fci_torque_cutoff_hz)))
+            fp[FCI_P.delay] = float(cfg.fci_command_delay_periods)
+            fp[FCI_P.abort_n] = float(cfg.fci_lost_cycles_abort)
+        self._wavy = cfg.table_waviness_amp_m > 0.0
+        self._wave = (cfg.table_waviness_amp_m, 2.0 * math.pi / cfg.table_waviness_wavelength_m)
+        self._table_z0 = float(self.model.geom_pos[self.table_geom][2])
+        #: The table's state depends on the tip's y (stiffness profile or waviness).
+        self.y_varies = self._k_varies or self._wavy
+        if self._wavy:
+            self._set_height(0.0)
+
+    def _set_height(self, y_m: float) -> None:
+        """Move the table to its height at ``y_m`` (wavy table; hot path)."""
+        amp, k = self._wave
+        self.model.geom_pos[self.table_geom][2] = self._table_z0 + amp * math.sin(k * y_m)
+
+    def table_at(self, y_m: float) -> None:
+        """The table's stiffness and height at the tip's ``y_m`` (before ``mj_step1``)."""
+        if self._k_varies:
+            self._set_spring(y_m)
+        if self._wavy:
+            self._set_height(y_m)
+
+    def lost_block(self, n: int) -> np.ndarray:
+        """Pre-draw which of ``n`` periods lose their command (1.0), ``fci`` only (zeros
+        otherwise): a stream of its own, so the F/T noise is the same with and without."""
+        if self._lost_rate <= 0.0:
+            return np.zeros(n)
+        return (self._lost_rng.random(n) < self._lost_rate).astype(np.float64)
+
+    @property
+    def lost_cycles(self) -> int:
+        """Periods whose command did not reach the robot so far (``fci``)."""
+        return int(self.ps[PL_S.fci + FCI_S.lost])
 
     def _bind_views(self) -> None:
         """Views into MjData's (fixed) buffers, made once: the hot path indexes nothing."""
@@ -222,9 +286,9 @@ class Plant:
         self.data.qpos[:7] = q0
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
-        if self._k_varies:
+        if self.y_varies:
             self._y_next = float(self.data.site_xpos[self.tip_site][1])
-            self._set_spring(self._y_next)
+            self.table_at(self._y_next)
         # Hold the arm with gravity torques so the initial F/T reading is the static one.
         self.data.ctrl[:7] = self.data.qfrc_bias[:7]
         mujoco.mj_forward(self.model, self.data)
@@ -232,7 +296,9 @@ class Plant:
             self._rng = np.random.default_rng(seed)
             if self._encoder:
                 self._enc_rng = np.random.default_rng([seed, 0xEC])
+            self._lost_rng = np.random.default_rng([seed, 0xFC1])
         self.ps[:] = 0.0
+        self.aborted = False
 
     @property
     def f_n_contact(self) -> float:
@@ -264,8 +330,8 @@ class Plant:
         (``encoder_noise``: 7 standard-normal samples for the encoder model; drawn here
         when None)."""
         m, d, s = self.model, self.data, self.state
-        if self._k_varies:
-            self._set_spring(self._y_next)  # the tip's y now, predicted one step ago
+        if self.y_varies:
+            self.table_at(self._y_next)     # the tip's y now, predicted one step ago
         mujoco.mj_step1(m, d)
         s.q[:] = self._qpos7
         s.qd[:] = self._qvel7
@@ -287,7 +353,7 @@ class Plant:
                 if self.pp[PL_P.enc_std] > 0.0:
                     self._enc_rng.standard_normal(out=encoder_noise)
             encode(self.pp, self.ps, s.q, s.jac, s.tip_pos_m, encoder_noise)
-        if self._k_varies:
+        if self.y_varies:
             self._y_next = s.tip_pos_m[1] + s.tip_twist[1] * self.dt
         return s
 
@@ -300,9 +366,17 @@ class Plant:
         s.f_z_true_n = float(ps[PL_S.f_true])
         s.in_contact = bool(ps[PL_S.in_contact])
 
-    def actuate(self, tau_nm: np.ndarray) -> None:
-        """Apply joint torques and the friction force, then run ``mj_step2``."""
-        self._ctrl7[:] = tau_nm
+    def actuate(self, tau_nm: np.ndarray, lost: float = 0.0) -> None:
+        """Apply joint torques and the friction force, then run ``mj_step2``. On the
+        ``fci`` plant the torque takes the FCI's command path (``lost``: 1.0 when this
+        period's command does not reach the robot; :attr:`aborted` after too many)."""
+        if self.fci:
+            if fci_command(self.pp[PL_P.fci:PL_P.fci + FCI_P.N],
+                           self.ps[PL_S.fci:PL_S.fci + FCI_S.N], tau_nm, self._ctrl7,
+                           float(lost)):
+                self.aborted = True
+        else:
+            self._ctrl7[:] = tau_nm
         s = self.state
         friction(self.pp, self.ps, s.tip_pos_m, s.tip_twist, self._tool_com, self._xfrc_tool,
                  self.mu_profile)

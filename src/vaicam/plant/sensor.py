@@ -9,6 +9,11 @@ them between MuJoCo's ``mj_step1`` and ``mj_step2``:
   sample, the optional first-order low-pass, the tangential force and the encoder model;
 * :func:`friction` (before ``mj_step2``): the regularised Coulomb force at the tip's
   lowest point as a Cartesian force on the tool (:mod:`vaicam.plant.contact`).
+
+On the ``fci`` plant (``plant.hardware``) :func:`sense` also models the F/T sensor's own
+latency and filter (a Bota sensor at 1 kHz: its FIR low-pass as a moving average of the
+last ``ft_taps`` samples, then ``ft_lat`` periods of transport), and the blocks ``fci``
+of the vectors hold the FCI's command path (:mod:`vaicam.plant.fci`).
 """
 
 from __future__ import annotations
@@ -18,19 +23,27 @@ import math
 import numpy as np
 
 from vaicam.jit import law, slots
+from vaicam.plant.fci import FCI_P, FCI_S
 
+#: Samples the ``fci`` F/T sensor's ring holds (latency + taps <= this).
+FT_RING = 16
 #: Parameters: the tool's weight [N], the low-pass coefficient (1: off), friction mu, the
 #: regularisation speed, the tip radius, native friction (1: MuJoCo's own), the encoder
 #: model (on, resolution, noise std), the period, mu varying along the path (1: the
-#: profile of ``mu_profile``), the profile's start and step along y.
+#: profile of ``mu_profile``), the profile's start and step along y; the ``fci`` plant's
+#: F/T sensor (``ft_taps``: 0 = the ideal plant's read-out, >= 1 the moving average;
+#: ``ft_lat``: whole periods of transport latency) and its command path (block ``fci``).
 PL_P = slots("PL_P", "tool_weight lp_alpha mu v_s tip_r native encoder enc_res enc_std dt "
-                     "mu_varies y0 dy")
+                     f"mu_varies y0 dy ft_taps ft_lat fci:{FCI_P.N}")
 #: State: the contact normal force after the last ``mj_step2``, the friction force's
 #: magnitude and vector, the filter, this period's reading, the tangential F/T force, the
 #: true normal force and contact flag, the tip twist, the wrench on the environment, the
-#: controller's view of the tip (encoder model), its tangential speed, the encoder errors.
+#: controller's view of the tip (encoder model), its tangential speed, the encoder errors;
+#: the ``fci`` F/T sensor (the ring of its last raw samples, the newest's index, started)
+#: and the command path's state (block ``fci``).
 PL_S = slots("PL_S", "fn f_fric fric:2 f_filt f_meas f_t f_true in_contact v_tan twist:6 "
-                     "wrench:6 pos_meas:3 twist_meas:6 enc_e:7 enc_prev:7 enc_first")
+                     "wrench:6 pos_meas:3 twist_meas:6 enc_e:7 enc_prev:7 enc_first "
+                     f"ft_ring:{FT_RING} ft_head ft_init fci:{FCI_S.N}")
 
 
 @law(inline=True)
@@ -61,7 +74,10 @@ def sense(p, s, jac, qd, ft_rot, ft_force, ft_torque, noise):
                     + ft_rot[i, 2] * ft_torque[2])
     fz = w[2] - p[PL_P.tool_weight]
     w[2] = fz
-    f_meas = -fz + noise                      # pressing on the table = force along -z
+    if p[PL_P.ft_taps] > 0.0:                 # the fci plant's sensor: filter, latency
+        f_meas = ft_sensor(p, s, -fz) + noise
+    else:
+        f_meas = -fz + noise                  # pressing on the table = force along -z
     if p[PL_P.lp_alpha] < 1.0:
         s[PL_S.f_filt] += p[PL_P.lp_alpha] * (f_meas - s[PL_S.f_filt])
         f_meas = s[PL_S.f_filt]
@@ -70,6 +86,33 @@ def sense(p, s, jac, qd, ft_rot, ft_force, ft_torque, noise):
     s[PL_S.f_true] = s[PL_S.fn]
     s[PL_S.in_contact] = 1.0 if s[PL_S.fn] > 0.0 else 0.0
     return f_meas
+
+
+@law(inline=True)
+def ft_sensor(p, s, f):
+    """The ``fci`` plant's F/T sensor on the raw normal force ``f``: into its ring of the
+    last :data:`FT_RING` samples, out the moving average of ``ft_taps`` samples that are
+    ``ft_lat`` periods old (the sensor's FIR low-pass, then the transport). The first
+    call fills the ring with ``f`` (a sensor at rest)."""
+    ring = s[PL_S.ft_ring:PL_S.ft_ring + FT_RING]
+    if s[PL_S.ft_init] == 0.0:
+        for i in range(FT_RING):
+            ring[i] = f
+        s[PL_S.ft_init] = 1.0
+    h = int(s[PL_S.ft_head]) + 1
+    if h >= FT_RING:
+        h = 0
+    ring[h] = f
+    s[PL_S.ft_head] = h
+    taps = int(p[PL_P.ft_taps])
+    j = h - int(p[PL_P.ft_lat])
+    acc = 0.0
+    for _ in range(taps):
+        if j < 0:
+            j += FT_RING
+        acc += ring[j]
+        j -= 1
+    return acc / taps
 
 
 @law

@@ -145,6 +145,9 @@ def start_configuration(plant: Plant, x_m: float, y_m: float, z_m: float) -> tup
 
 
 STOP_STATUS = {"sensor_fault": "sensor_fault_stop"}
+#: The status of an episode in which the robot stopped itself (``fci`` plant: too many
+#: lost cycles in a row, libfranka's reflex of that name).
+ROBOT_ABORT = "communication_constraints_violation"
 LOOPS = ("auto", "fused", "staged")
 
 
@@ -268,11 +271,7 @@ def _rollout(cfg: VaicamConfig, plant: Plant, cycle: ControlCycle, pos_ref, f_re
     dt = plant.dt
     tau0 = cycle.safety.last_tau.copy()
     n_max = n_steps_upper_bound(cfg, pos_ref, dt)
-    enc = bool(plant.pp[L.PL_P.encoder])
-    noise = np.zeros((n_max, 8 if enc else 1))      # F/T noise, then the encoders'
-    noise[:, 0] = plant.noise_block(n_max)
-    if enc:
-        noise[:, 1:] = plant.encoder_noise_block(n_max)
+    noise = L.episode_noise(plant, n_max)     # F/T noise, the encoders', the lost cycles
     log = np.zeros((LOG.N, n_max))
     run = _loop_fused if fused else _loop_staged
     n, status, wall = run(cfg, plant, cycle, pos_ref, f_ref_fn, inj, hooks, progress, noise,
@@ -281,6 +280,8 @@ def _rollout(cfg: VaicamConfig, plant: Plant, cycle: ControlCycle, pos_ref, f_re
     ctrl = cycle.force
     metrics = episode_metrics(out, cfg, status, wall, cycle.safety, ctrl)
     metrics.update(supervisor_metrics(out, cfg, tau, tau0, cycle.safety, ctrl, inj, dt))
+    if plant.fci:                     # (the ideal plant's metrics stay the paper run's)
+        metrics["lost_cycles"] = plant.lost_cycles
     return EpisodeResult(out, metrics, cfg)
 
 
@@ -311,7 +312,7 @@ def _loop_fused(cfg, plant: Plant, cycle: ControlCycle, pos_ref, f_ref_fn, inj, 
     model = L.fused_optimizer(ctrl.optimizer)
     period = L.period_dfc if model is None else L.period_model
     extra = () if model is None else model
-    k_varies = plant._k_varies
+    y_varies = plant.y_varies
     dt = plant.dt
     z0 = float(cycle.pos_d[2])
     clock = PhaseClock.for_episode(cfg, pos_ref.duration_s)
@@ -329,8 +330,8 @@ def _loop_fused(cfg, plant: Plant, cycle: ControlCycle, pos_ref, f_ref_fn, inj, 
     k = 0
     for k in range(n_max):  # noqa: B007 - k is used after the loop
         t = k * dt
-        if k_varies:
-            plant._set_spring(plant._y_next)   # the tip's y now, predicted one step ago
+        if y_varies:
+            plant.table_at(plant._y_next)      # the tip's y now, predicted one step ago
         step1(m, d)
         jac_site(m, d, jp, jr, site)
         solve_m(m, d, x, jac)
@@ -342,9 +343,14 @@ def _loop_fused(cfg, plant: Plant, cycle: ControlCycle, pos_ref, f_ref_fn, inj, 
         if trip:
             if trip < 0:
                 L.bad_period(trip)
+            if trip == L.FCI_ABORT:          # the robot stopped itself: the episode ends
+                plant.aborted = True
+                status = ROBOT_ABORT
+                k += 1
+                break
             status = STOP_STATUS.get(TRIPS[trip], f"{TRIPS[trip]}_stop")
             clock.stop(t)
-        if k_varies:
+        if y_varies:
             plant._y_next = tip_y[0] + vy[0] * dt
         step2(m, d)
         ps[PL_S.fn] = contact_force()
@@ -378,6 +384,7 @@ def _loop_staged(cfg, plant: Plant, cycle: ControlCycle, pos_ref, f_ref_fn, inj,
     explore = ctrl.exploration if ctrl.exploration is not None else np.zeros(1)
     state = ctrl.state
     enc = bool(pp[L.PL_P.encoder])
+    lost_col = L.noise_columns(plant) - 1 if plant.fci else 0
     z0 = float(pos_d[2])
     status = "completed"
     f_hold = f_ref_fn(0.0)
@@ -417,11 +424,15 @@ def _loop_staged(cfg, plant: Plant, cycle: ControlCycle, pos_ref, f_ref_fn, inj,
         else:
             cycle.torque_law(f_ref, tau)
             cycle.safety.filter(tau, tau)
-        plant.actuate(tau)
+        plant.actuate(tau, noise[k, lost_col] if plant.fci else 0.0)
         # ---- log (true state at the start of step k, command of step k)
         v_log = v_tan if inj is None else true_tangential_speed(st)
         log_row(P, S, ps, log, k, t, st.tip_pos_meas_m, st.tip_twist_meas, v_log, f_ref, z0,
                 clock.phase, inj is not None and inj.active, tau)
+        if plant.aborted:                   # the robot stopped itself: the episode ends
+            status = ROBOT_ABORT
+            k += 1
+            break
         if bar is not None and k % 1000 == 0:
             bar.update(1000 * dt)
     else:

@@ -7,6 +7,7 @@
         cycle_head                  supervisor, approach, DFC (vaicam.control.cycle)
         [opt_run, fc_model]         Algorithm 1 with the compiled ensemble (period_model)
         cycle_tail, cycle_torque    limits, stop, impedance law, safety filter
+        [fci_command]               the FCI's command path (plant.hardware = "fci")
         friction, log_row           the friction force for mj_step2, the log column
     mj_step2; the contact normal force                          (MuJoCo)
 
@@ -45,12 +46,16 @@ from vaicam.control.optimizer import (
     opt_shift_previous,
 )
 from vaicam.jit import law, slots
+from vaicam.plant.fci import FCI_P, FCI_S, fci_command
 from vaicam.plant.sensor import PL_P, PL_S, encode, friction, norm2, sense
 from vaicam.rollout.log import log_row
 
 #: Offsets (into ``D``) and sizes of the loop (int64 vector ``LI``).
 LI_ = slots("LI_", "qpos qvel ctrl bias xfrc com tip_pos tip_mat ft_mat ft_force ft_torque "
-                   "encoder has_model n_state n_grid n_mu")
+                   "encoder has_model n_state n_grid n_mu fci lost_col")
+#: What a period law returns when the robot stopped itself (the ``fci`` plant's
+#: ``communication_constraints_violation``): not a trip of the controller's.
+FCI_ABORT = 100
 #: The loop's work vector ``W``: the Jacobian, ``(M^-1 J^T)^T``, the torque, the model's
 #: state, then (``n_mu``) mu along the path.
 LW = slots("LW", "jac:42 x:42 tau:7 state:16 mu")
@@ -80,10 +85,12 @@ def period_begin(LI, D, W, P, S, pp, ps, noise, k, f_ref, explore):
 
 
 @law
-def period_end(LI, D, W, P, S, pp, ps, code, log, k, t, f_ref, z_start, phase):
+def period_end(LI, D, W, P, S, pp, ps, noise, code, log, k, t, f_ref, z_start, phase):
     """The rest of the period after the controller's head (and the optimizer): the stop
-    decision, the torque into MjData's ``ctrl``, the friction force into its
-    ``xfrc_applied``, the log column ``k``; returns the trip code."""
+    decision, the torque into MjData's ``ctrl`` (on the ``fci`` plant through the FCI's
+    command path, ``noise[k, lost_col]`` this period's lost flag), the friction force
+    into its ``xfrc_applied``, the log column ``k``; returns the trip code, or
+    :data:`FCI_ABORT` when the robot stopped itself."""
     jac = W[LW.jac:LW.jac + 42].reshape((6, 7))
     x = W[LW.x:LW.x + 42].reshape((6, 7))
     tau = W[LW.tau:LW.tau + 7]
@@ -100,8 +107,13 @@ def period_end(LI, D, W, P, S, pp, ps, code, log, k, t, f_ref, z_start, phase):
     trip = cycle_tail(P, S, code, pos)
     cycle_torque(P, S, pos, rot, tw, qpos, qvel, jac, D[LI[LI_.bias]:LI[LI_.bias] + 7], x, tau)
     ctrl = D[LI[LI_.ctrl]:LI[LI_.ctrl] + 7]
-    for i in range(7):
-        ctrl[i] = tau[i]
+    if LI[LI_.fci] != 0:
+        if fci_command(pp[PL_P.fci:PL_P.fci + FCI_P.N], ps[PL_S.fci:PL_S.fci + FCI_S.N], tau,
+                       ctrl, noise[k, LI[LI_.lost_col]]) != 0 and trip == 0:
+            trip = FCI_ABORT
+    else:
+        for i in range(7):
+            ctrl[i] = tau[i]
     friction(pp, ps, tip, ps[PL_S.twist:PL_S.twist + 6], D[LI[LI_.com]:LI[LI_.com] + 3],
              D[LI[LI_.xfrc]:LI[LI_.xfrc] + 6], W[LW.mu:LW.mu + LI[LI_.n_mu]])
     log_row(P, S, ps, log, k, t, pos, tw, norm2(tw[0], tw[1]), f_ref, z_start, phase, False,
@@ -137,7 +149,7 @@ def period_model(LI, D, W, P, S, pp, ps, noise, explore, log, k, t, f_ref, z_sta
                 return -1
     elif code == FC_LOST:
         opt_reset(O)
-    return period_end(LI, D, W, P, S, pp, ps, code, log, k, t, f_ref, z_start, phase)
+    return period_end(LI, D, W, P, S, pp, ps, noise, code, log, k, t, f_ref, z_start, phase)
 
 
 @law(inline=True)
@@ -153,7 +165,7 @@ def period_dfc(LI, D, W, P, S, pp, ps, noise, explore, log, k, t, f_ref, z_start
     """One period without an optimizer (the DFC, data collection): :func:`period_begin`,
     :func:`period_end`; returns the trip code."""
     code = period_begin(LI, D, W, P, S, pp, ps, noise, k, f_ref, explore)
-    return period_end(LI, D, W, P, S, pp, ps, code, log, k, t, f_ref, z_start, phase)
+    return period_end(LI, D, W, P, S, pp, ps, noise, code, log, k, t, f_ref, z_start, phase)
 
 
 def mjdata_view(data, fields: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[str, int]]:
@@ -172,7 +184,7 @@ def mjdata_view(data, fields: dict[str, np.ndarray]) -> tuple[np.ndarray, dict[s
     return view, {k: (a - base) // 8 for k, a in addrs.items()}
 
 
-__all__ = ["CYC_P", "CYC_S", "FC_LOST", "FC_MODEL", "FC_P", "FC_S", "FLAG_BLEED",
+__all__ = ["CYC_P", "CYC_S", "FCI_ABORT", "FC_LOST", "FC_MODEL", "FC_P", "FC_S", "FLAG_BLEED",
            "FLAG_FALLBACK", "FLAG_GOVERNOR", "LI_", "LW", "PL_P", "fc_model", "mjdata_view",
            "period_begin", "period_dfc", "period_end"]
 
@@ -198,6 +210,8 @@ class LoopBuffers:
         for name, o in off.items():
             LI[getattr(LI_, name)] = o
         LI[LI_.encoder] = 1 if plant.pp[PL_P.encoder] else 0
+        LI[LI_.fci] = 1 if plant.fci else 0
+        LI[LI_.lost_col] = noise_columns(plant) - 1
         layout = cycle.force.layout
         LI[LI_.n_state] = layout.n_state if layout is not None else 1
         if LI[LI_.n_state] > 16:
@@ -210,6 +224,24 @@ class LoopBuffers:
         self.x = self.W[LW.x:LW.x + 42].reshape(6, 7)
         self.tip_pos = self.D[off["tip_pos"]:off["tip_pos"] + 3]
         self.no_explore = np.zeros(1)
+
+
+def noise_columns(plant) -> int:
+    """Columns of an episode's pre-drawn randomness: the F/T noise, the encoders' 7 (with
+    the encoder model), the lost-cycle flags (on the ``fci`` plant)."""
+    return 1 + (7 if plant.pp[PL_P.encoder] else 0) + (1 if plant.fci else 0)
+
+
+def episode_noise(plant, n: int) -> np.ndarray:
+    """The episode's pre-drawn randomness, ``n`` periods x :func:`noise_columns`."""
+    enc = bool(plant.pp[PL_P.encoder])
+    noise = np.zeros((n, noise_columns(plant)))
+    noise[:, 0] = plant.noise_block(n)
+    if enc:
+        noise[:, 1:8] = plant.encoder_noise_block(n)
+    if plant.fci:
+        noise[:, -1] = plant.lost_block(n)
+    return noise
 
 
 def fused_optimizer(opt):
