@@ -34,6 +34,20 @@ def test_simulate_dfc_writes_episode_config_metrics_and_plot(tmp_path):
     assert (out / "episode.png").stat().st_size > 10_000
 
 
+def test_simulate_on_the_fci_plant_names_it_in_config_and_metrics(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["simulate", "--plant", "fci", "--speed", "0.2", "--length", "0.1",
+                 "--out", str(out), "--no-progress"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["plant_hardware"] == "fci" and metrics["lost_cycles"] >= 0
+    assert json.loads((out / "config.json").read_text())["plant"]["hardware"] == "fci"
+    assert "on plant fci" in capsys.readouterr().out
+    ideal = tmp_path / "ideal"
+    assert main(["simulate", "--speed", "0.2", "--length", "0.1", "--out", str(ideal),
+                 "--no-progress"]) == 0
+    assert json.loads((ideal / "metrics.json").read_text())["plant_hardware"] == "ideal"
+
+
 def test_config_file_then_flags(tmp_path):
     cfg_file = tmp_path / "c.json"
     cfg_file.write_text(json.dumps({"episode": {"speed_mps": 0.2, "length_m": 0.2},
@@ -55,6 +69,11 @@ def test_config_file_then_flags(tmp_path):
     (["simulate", "--out", "/proc/vaicam-not-writable"], "not writable"),
     (["simulate", "--config", "{tmp}/missing.json", "--out", "{tmp}/a"], "not found"),
     (["train", "--data", "{tmp}/nodata", "--state", "sma", "--out", "{tmp}/m"], "nodata"),
+    (["simulate", "--plant", "gazebo", "--out", "{tmp}/a"], "invalid choice"),
+    (["experiment", "control", "--force-freqs", "0,2", "--test", "{tmp}/t", "--out", "{tmp}/o"],
+     "frequencies"),
+    (["experiment", "ma", "--force-freqs", "1", "--out", "{tmp}/o"], "experiment control"),
+    (["stability", "--steps", "0"], "positive integer"),
 ])
 def test_bad_input_is_one_line_exit_2(tmp_path, argv, fragment):
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]

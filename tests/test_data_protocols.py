@@ -139,3 +139,17 @@ def test_mixed_variant_explores_every_other_episode_sparsely():
     assert all(p.params["exploration_m"] == 0.003 for p in explored)
     sma = plan_protocol("sma", "quick", variant="mixed")
     assert sma[-1].split == "val" and sma[-1].params["exploration_m"] > 0
+
+
+def test_fast_variant_covers_force_sines_up_to_5_hz_and_changes_nothing_else():
+    from vaicam.data.protocols import DATA_VARIANTS
+
+    paper = plan_protocol("dma", "paper", seed=0)
+    fast = plan_protocol("dma", "paper", seed=0, variant="fast")
+    f = [p.params["force_freq_hz"] for p in fast]
+    assert 0.2 <= min(f) and max(f) <= 5.0 and max(f) > 3.0
+    for a, b in zip(paper, fast, strict=True):
+        assert (a.name, a.seed, a.split) == (b.name, b.seed, b.split)
+        assert {k: v for k, v in a.params.items() if k != "force_freq_hz"} == {
+            k: v for k, v in b.params.items() if k != "force_freq_hz"}
+    assert not DATA_VARIANTS["fast"].in_extensions and DATA_VARIANTS["explore"].in_extensions

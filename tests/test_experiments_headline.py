@@ -94,3 +94,24 @@ def test_the_repository_readme_has_the_markers():
 
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert text.count(MARK_START) == 1 and text.count(MARK_END) == 1
+
+
+def test_an_fci_run_fills_its_own_block_with_true_and_measured(tmp_path, capsys):
+    from vaicam.experiments.headline import MARKS
+
+    res = _results()
+    res["plant_hardware"] = "fci"
+    res["control"]["rmse_true_n"] = {k: [0.5 * x for x in v]
+                                     for k, v in res["control"]["rmse_n"].items()}
+    run = tmp_path / "fci"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps(res))
+    start, end = MARKS["fci"]
+    readme = tmp_path / "README.md"
+    readme.write_text(README + f"\n{start}\n{end}\n")
+    assert main(["headline", "--run", str(run), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert "old table" in text                      # the ideal block is untouched
+    block = text.split(start)[1].split(end)[0]
+    assert "`fci` plant" in block and "| 0.2 | 0.75 / 1.5 | 0.0305 / 0.061 |" in block
+    assert "On the true force VAICAM has a lower RMSE than DFC (paper) at 3/3" in block

@@ -202,9 +202,11 @@ def test_report_and_results_json(tmp_path):
     for figure in ("0.0397", "0.3877", "5.5422", "2.0579", "1.9273"):
         assert figure in md
     results = json.loads((tmp_path / "results.json").read_text())
-    assert set(results) == {"profile", "data_variant", "ma", "control", "variants", "timing_s",
-                            "provenance"}
+    assert set(results) == {"profile", "data_variant", "plant_hardware", "ma", "control",
+                            "variants", "timing_s", "provenance"}
     assert results["data_variant"] == "paper" and results["variants"] == {}
+    assert results["plant_hardware"] == "ideal"          # the config names no other
+    assert "Plant: `ideal`" in md
     assert "## Headline" in md and "## How this run differs from the paper" in md
     assert "VAICAM has the lower RMSE at 3 of 3 speeds" in md    # against DFC (paper)
     assert results["ma"] == ma and results["control"] == control
@@ -336,3 +338,17 @@ def test_report_and_results_carry_provenance(tmp_path):
         assert text in md, text
     saved = json.loads((tmp_path / "results.json").read_text())["provenance"]
     assert saved == prov
+
+
+def test_fci_tables_lead_with_the_true_force_and_name_the_plant(tmp_path):
+    speeds, rmse = hand_made_control()
+    true = {c: [0.5 * sum(v) / len(v) for v in per] for c, per in rmse.items()}
+    control = write_control_outputs(tmp_path, speeds, rmse, plant_hardware="fci",
+                                    rmse_true_n=true)
+    md = (tmp_path / "table_control.md").read_text()
+    assert "Plant: `fci`" in md and "true / measured [N]" in md
+    assert "paper DFC" not in md                  # the paper's Gazebo figures: another plant
+    row = next(line for line in md.splitlines() if line.startswith(f"| {speeds[0]:g} "))
+    first = row.split("|")[2].strip()
+    assert first.startswith(f"{true['dfc'][0]:.4g} / ")
+    assert control["plant_hardware"] == "fci" and control["rmse_true_n"] == true

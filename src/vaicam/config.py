@@ -459,7 +459,7 @@ class EpisodeConfig:
                                   doc="duration of a static-waypoint episode")
     force_mean_n: float = _f(12.0, lo=0.0, hi=60.0, lo_open=True)
     force_amp_n: float = _f(4.0, lo=0.0, hi=60.0)
-    force_freq_hz: float = _f(0.2, lo=0.0, hi=50.0)
+    force_freq_hz: float = _f(0.2, lo=0.0, hi=250.0)
     force_phase_rad: float = _f(0.0, lo=-10.0, hi=10.0)
     seed: int = _f(0, lo=0)
     exploration_m: float = _f(0.0, lo=0.0, hi=0.02,

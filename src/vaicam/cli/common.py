@@ -50,13 +50,34 @@ EPISODE_FLAGS = {"controller": "controller", "speed": "speed_mps", "length": "le
 
 
 def resolve_config(args: argparse.Namespace) -> VaicamConfig:
-    """Defaults <- --config file <- command-line flags, validated."""
+    """Defaults <- --config file <- command-line flags (episode flags, ``--plant``),
+    validated."""
     from vaicam.config import default_config, from_dict, load_config_file
 
     cfg = load_config_file(args.config) if getattr(args, "config", None) else default_config()
     changes = {key: getattr(args, flag) for flag, key in EPISODE_FLAGS.items()
                if getattr(args, flag, None) is not None}
-    return from_dict({"episode": changes}, cfg) if changes else cfg
+    cfg = from_dict({"episode": changes}, cfg) if changes else cfg
+    return with_plant(args, cfg)
+
+
+def add_plant_flag(p: argparse.ArgumentParser) -> None:
+    """``--plant ideal|fci`` (``plant.hardware``; over ``--config``)."""
+    from vaicam.config import HARDWARE_PROFILES
+
+    p.add_argument("--plant", choices=HARDWARE_PROFILES, default=None,
+                   help="plant profile (plant.hardware): ideal = the paper's reproduction "
+                        "(default), fci = a Panda through libfranka's FCI with a Bota F/T "
+                        "sensor (command one tick later, 100 Hz torque filter, lost cycles, "
+                        "the sensor's latency and filter; docs/design.md section 23)")
+
+
+def with_plant(args: argparse.Namespace, cfg: VaicamConfig) -> VaicamConfig:
+    """``cfg`` with ``--plant`` applied (unchanged without the flag)."""
+    from vaicam.config import override
+
+    hw = getattr(args, "plant", None)
+    return cfg if hw is None else override(cfg, "plant", hardware=hw)
 
 
 def add_data_variant_flag(p: argparse.ArgumentParser) -> None:

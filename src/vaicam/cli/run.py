@@ -9,6 +9,7 @@ from vaicam.cli.common import (
     add_data_variant_flag,
     add_episode_flags,
     add_fault_argument,
+    add_plant_flag,
     add_workers_flags,
     executor_of,
     positive_workers,
@@ -33,12 +34,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     write_episode(out / "episode.parquet", res.columns,
                   metadata={"controller": cfg.episode.controller, "version": __version__})
     atomic_write_json(out / "config.json", to_dict(cfg))
-    atomic_write_json(out / "metrics.json", res.metrics)
+    atomic_write_json(out / "metrics.json", {**res.metrics,
+                                             "plant_hardware": cfg.plant.hardware})
     m = res.metrics
     if args.plot:
         plot_episode(res.columns, out / "episode.png",
                      title=f"{m['controller']} at {m['speed_mps']} m/s: RMSE {m['rmse_n']:.3f} N")
-    print(f"{m['controller']}: rmse {m['rmse_n']:.4f} N (true force {m['rmse_true_n']:.4f} N), "
+    print(f"{m['controller']} on plant {cfg.plant.hardware}: rmse {m['rmse_n']:.4f} N (true "
+          f"force {m['rmse_true_n']:.4f} N), "
           f"max f_z {m['max_f_z_n']:.2f} N, "
           f"status {m['status']}, {m['steps']} steps in {m['wall_time_s']:.2f} s "
           f"({m['realtime_factor']:.1f}x real time) -> {out}")
@@ -102,6 +105,7 @@ def register(sub) -> None:
     s = sub.add_parser("simulate", help="run one episode and save its trace and metrics")
     add_episode_flags(s)
     s.add_argument("--out", type=Path, required=True, help="output folder")
+    add_plant_flag(s)
     s.add_argument("--plot", action="store_true", help="also write episode.png")
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_fault_argument(s)
@@ -113,6 +117,7 @@ def register(sub) -> None:
     c.add_argument("--out", type=Path, required=True, help="dataset folder")
     c.add_argument("--seed", dest="seed_dataset", type=int, default=0, help="protocol seed")
     c.add_argument("--config", type=Path, help="JSON config (plant, gains ...)")
+    add_plant_flag(c)
     add_data_variant_flag(c)
     add_workers_flags(c)
     c.set_defaults(func=cmd_collect)

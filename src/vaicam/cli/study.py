@@ -9,10 +9,13 @@ from pathlib import Path
 from vaicam.cli.common import (
     add_data_variant_flag,
     add_fault_argument,
+    add_plant_flag,
     add_workers_flags,
     executor_of,
+    positive_int,
     positive_workers,
     resolve_config,
+    with_plant,
 )
 from vaicam.errors import ConfigError
 
@@ -22,6 +25,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     if args.which == "extensions":
         return cmd_extensions(args)
+    if getattr(args, "force_freqs", None) and args.which != "control":
+        raise ConfigError("--force-freqs is a variant of experiment control (Experiment II)")
     if args.which == "control":
         _control_controllers(args)
     needed = ("sma", "dma", "test") if args.which == "ma" else ("test", *args.layouts)
@@ -76,6 +81,14 @@ def _run_experiment(args: argparse.Namespace) -> int:
         ma = run_experiment_ma(args.sma, args.dma, args.test, args.out,
                                workers=positive_workers(args), progress=not args.no_progress)
         print(ma_table_markdown(ma))
+    elif args.force_freqs:
+        from vaicam.experiments.experiment_control import run_force_freqs
+
+        summary = run_force_freqs(args.sma, args.dma, args.test, args.out, args.force_freqs,
+                                  cfg=args.control_cfg, workers=positive_workers(args),
+                                  progress=not args.no_progress, controllers=args.ctrls,
+                                  executor=executor_of(args))
+        print(summary["markdown"], end="")
     else:
         from vaicam.experiments.experiment_control import run_experiment_control
         from vaicam.experiments.report import control_table_markdown
@@ -92,16 +105,17 @@ def _run_experiment(args: argparse.Namespace) -> int:
 
 
 def _control_config(args: argparse.Namespace):
-    """Experiment II's config: the test set's own (None) or, with ``--config``, that file
-    applied over the test set's config (the references and plant the lines were drawn
-    with; only what the file names changes)."""
-    if getattr(args, "config", None) is None:
+    """Experiment II's config: the test set's own (None) or, with ``--config`` and / or
+    ``--plant``, those applied over the test set's config (the references and plant the
+    lines were drawn with; only what they name changes)."""
+    if getattr(args, "config", None) is None and getattr(args, "plant", None) is None:
         return None
     from vaicam.config import default_config, from_dict, load_config_file
     from vaicam.data.episodes import load_dataset
 
     base = from_dict(load_dataset(args.test, verify=False).manifest["config"], default_config())
-    return load_config_file(args.config, base)
+    cfg = load_config_file(args.config, base) if args.config is not None else base
+    return with_plant(args, cfg)
 
 
 def ext_sizes_of(args: argparse.Namespace):
@@ -163,7 +177,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     reproduce(args.profile, args.out, seed=args.seed_dataset, workers=positive_workers(args),
               fresh=args.fresh, cfg=cfg, progress=not args.no_progress,
               executor=executor_of(args), extensions=args.extensions,
-              variant=args.data_variant)
+              variant=args.data_variant, force_freqs=args.force_freqs)
     print(f"report: {Path(args.out) / 'report.md'}")
     return 0
 
@@ -171,9 +185,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_headline(args: argparse.Namespace) -> int:
     from vaicam.experiments.headline import headline_markdown, load_results, replace_block
 
-    block = headline_markdown(load_results(args.run), run_label=str(args.run))
+    results = load_results(args.run)
+    block = headline_markdown(results, run_label=str(args.run))
     if args.readme is not None:
-        replace_block(args.readme, block)
+        replace_block(args.readme, block, results.get("plant_hardware", "ideal"))
         print(f"headline table of {args.run} -> {args.readme}")
     else:
         print(block, end="")
@@ -268,15 +283,15 @@ def cmd_tune_dfc(args: argparse.Namespace) -> int:
     from vaicam.io import atomic_write_json
 
     workers = positive_workers(args)
-    cfg = load_config_file(args.config) if args.config else default_config()
+    cfg = with_plant(args, load_config_file(args.config) if args.config else default_config())
     grid = dict(args.grid) if args.grid else None
     rep = tune_dfc(args.profile, args.seed, grid, cfg, args.max_duration, workers,
                    progress=not args.no_progress)
     atomic_write_json(args.out, rep)
     print(to_markdown(rep))
     b, c = rep["best"], rep["chosen"]
-    print(f"tune-dfc: {len(rep['results'])} grid points x {len(rep['plans'])} DMA training "
-          f"plans in {rep['wall_time_s']:.0f} s; best ki_mpns = {b['gains']['ki_mpns']:g} "
+    print(f"tune-dfc on plant {rep['plant_hardware']}: {len(rep['results'])} grid points x "
+          f"{len(rep['plans'])} DMA training plans in {rep['wall_time_s']:.0f} s; best ki_mpns = {b['gains']['ki_mpns']:g} "
           f"({b['rmse_mean_n']:.4f} N); chosen (gain margin {rep['margin']:g}) kp_mpn = "
           f"{c['gains']['kp_mpn']:g}, ki_mpns = {c['gains']['ki_mpns']:g}: mean RMSE "
           f"{c['rmse_mean_n']:.4f} N -> {args.out}")
@@ -328,11 +343,42 @@ def cmd_digests(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_stability(args: argparse.Namespace) -> int:
+    from vaicam.config import load_config_file
+    from vaicam.experiments.stability import stability_report, to_markdown
+    from vaicam.io import atomic_write_json
+
+    cfg = load_config_file(args.config) if args.config else None
+    profiles = (args.plant,) if args.plant else ("ideal", "fci")
+    rep = stability_report(profiles, cfg, steps=args.steps)
+    print(to_markdown(rep), end="")
+    if args.out:
+        atomic_write_json(args.out, rep)
+        print(f"-> {args.out}")
+    return 0
+
+
 def register(sub) -> None:
     """Add the study commands to the ``vaicam`` subparsers."""
     for add in (_add_experiment, _add_reproduce, _add_headline, _add_bench, _add_faults, _add_tune_hybrid,
-                _add_tune_dfc, _add_tune_plus, _add_dfc_gain, _add_digests):
+                _add_tune_dfc, _add_tune_plus, _add_dfc_gain, _add_digests, _add_stability):
         add(sub)
+
+
+def _add_stability(sub) -> None:
+    s = sub.add_parser("stability", help="the plant's DFC stability limit on static contact: "
+                                         "measured (bisection) vs the analytic bound",
+                       description="The largest DFC integral gain that decays on static "
+                       "contact, bisected on short static episodes, beside the gain margin "
+                       "of the loop integrator + delay + filters computed from the same "
+                       "plant parameters (vaicam.experiments.stability)")
+    add_plant_flag(s)
+    s.add_argument("--steps", type=positive_int, default=6,
+                   help="bisection steps (default 6: ~7 %% resolution)")
+    s.add_argument("--config", type=Path, help="JSON config (partial ok)")
+    s.add_argument("--out", type=Path, help="write the report as JSON")
+    s.set_defaults(func=cmd_stability)
+
 
 
 def _add_experiment(sub) -> None:
@@ -364,9 +410,33 @@ def _add_experiment(sub) -> None:
                         "'package.module:Class', 'file.py:Class' or an entry point of group "
                         "vaicam.controllers (docs/own_controller.md)")
     e.add_argument("--config", type=Path, help="JSON config applied to every episode")
+    add_force_freqs_flag(e)
+    add_plant_flag(e)
     add_data_variant_flag(e)
     add_workers_flags(e)
     e.set_defaults(func=cmd_experiment)
+
+
+def _force_freqs_arg(text: str) -> tuple[float, ...]:
+    import math
+
+    try:
+        vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        vals = ()
+    if not vals or not all(math.isfinite(v) and 0.0 < v <= 50.0 for v in vals):
+        raise argparse.ArgumentTypeError(f"expected comma-separated frequencies in (0, 50] "
+                                         f"Hz, e.g. 1,2,5; got {text!r}")
+    return vals
+
+
+def add_force_freqs_flag(p) -> None:
+    p.add_argument("--force-freqs", type=_force_freqs_arg, default=None, dest="force_freqs",
+                   metavar="F1,F2,...",
+                   help="Experiment II on faster force references: every test line with its "
+                        "force sine at each of these frequencies [Hz] (e.g. 1,2,5); "
+                        "reproduce trains its models on the 'fast' data variant (force sines "
+                        "up to 5 Hz) for it")
 
 
 def _add_headline(sub) -> None:
@@ -374,7 +444,9 @@ def _add_headline(sub) -> None:
                        description="Print the headline table (Experiment II per speed: the "
                        "paper's Table 4 beside this run, and the tuned DFC) from RUN/"
                        "results.json; with --readme, replace the block between "
-                       "'<!-- headline:start -->' and '<!-- headline:end -->' instead")
+                       "'<!-- headline:start -->' and '<!-- headline:end -->' instead "
+                       "(a run on the fci plant: its own block, '<!-- headline-fci:start "
+                       "-->' ... '<!-- headline-fci:end -->')")
     h.add_argument("--run", type=Path, required=True,
                    help="folder of a finished 'vaicam reproduce' run (e.g. results/paper)")
     h.add_argument("--readme", type=Path, default=None,
@@ -389,6 +461,8 @@ def _add_reproduce(sub) -> None:
     r.add_argument("--fresh", action="store_true", help="delete OUT and start over")
     r.add_argument("--seed", dest="seed_dataset", type=int, default=0)
     r.add_argument("--config", type=Path, help="JSON config applied to every stage")
+    add_plant_flag(r)
+    add_force_freqs_flag(r)
     r.add_argument("--extensions", action="store_true",
                    help="also run Experiment III (vaicam experiment extensions) on the same "
                         "profile and models, and every other data variant's Experiments I "
@@ -476,6 +550,7 @@ def _add_tune_dfc(sub) -> None:
     d.add_argument("--max-duration", type=float, default=10.0,
                    help="shorten each training plan to this many seconds (default 10)")
     d.add_argument("--config", type=Path, help="JSON config (partial ok)")
+    add_plant_flag(d)
     d.add_argument("--workers", type=int, default=None, help="worker processes (default: all)")
     d.add_argument("--no-progress", action="store_true")
     d.set_defaults(func=cmd_tune_dfc)

@@ -47,8 +47,15 @@ the base controller while SMA, DMA and DMA-P data are recorded.
             validation set of training-like plans with their own seed, never on test
             lines (docs/extensions.md, issue 13; ``scripts/markov_mixed_sweep.py``).
 
-All variants have the same plans (names, seeds, references); only the exploration
-differs. The test protocol never explores, whatever the variant.
+``fast``    (issue 21) the base controller only, as ``paper``, with the training force
+            sines' frequency drawn from [0.2, 5] Hz instead of [0.2, 2] Hz: data that
+            cover the faster force references of Experiment II's ``--force-freqs``
+            variant (ORACLE's public code trains on force sines up to 5 Hz). Not one of
+            the variants ``reproduce --extensions`` compares (it serves that study).
+
+All variants have the same plans (names, seeds); only the exploration (and for
+``fast`` the force sines' frequency) differs. The test protocol never explores,
+whatever the variant.
 
 ``quick`` keeps the structure and shrinks counts and durations so the whole
 pipeline runs in minutes.
@@ -132,6 +139,10 @@ class DataVariant:
     #: ``explore_every - 1`` (1 = all of them; separately for train and validation)
     explore_every: int = 1
     exploration_zero_prob: float = 0.0   # chance that an exploration level is 0 (sparse)
+    #: [Hz] range of the training force sines' frequency
+    force_freq_hz: tuple[float, float] = (0.2, 2.0)
+    #: compared with the others by ``reproduce --extensions``
+    in_extensions: bool = True
 
     def explores(self, i: int) -> bool:
         """Whether episode ``i`` (of its split) records an exploration residual."""
@@ -155,6 +166,9 @@ DATA_VARIANTS: dict[str, DataVariant] = {v.name: v for v in (
     DataVariant("mixed", "every other episode DFC alone, the others DFC + a sparse "
                 "+-3 mm residual (half its levels 0) held 5-50 ms (issue 13)",
                 MIXED_EXPLORATION_M, explore_every=2, exploration_zero_prob=0.5),
+    DataVariant("fast", "base controller only, training force sines up to 5 Hz (the data of "
+                "Experiment II's --force-freqs; issue 21)", force_freq_hz=(0.2, 5.0),
+                in_extensions=False),
 )}
 
 
@@ -187,12 +201,15 @@ def _rngs(protocol: str, seed: int, n: int) -> list[tuple[np.random.Generator, i
     return [(np.random.default_rng(k), int(k.generate_state(1)[0])) for k in kids]
 
 
-def _exaggerated_force(rng: np.random.Generator, explore: dict[str, float]) -> dict[str, float]:
+def _exaggerated_force(rng: np.random.Generator, explore: dict[str, float],
+                       freq_hz: tuple[float, float] = (0.2, 2.0)) -> dict[str, float]:
     """Training force reference: amplitude beyond what the DFC tracks, f_ref >= 2 N
-    (``explore``: the episode's exploration parameters, :meth:`DataVariant.params`)."""
+    (``explore``: the episode's exploration parameters, :meth:`DataVariant.params`;
+    ``freq_hz``: the range of the sine's frequency, :attr:`DataVariant.force_freq_hz`)."""
     mean = rng.uniform(8.0, 18.0)
     amp = min(rng.uniform(4.0, 12.0), mean - 2.0)
-    return {"force_mean_n": mean, "force_amp_n": amp, "force_freq_hz": rng.uniform(0.2, 2.0),
+    return {"force_mean_n": mean, "force_amp_n": amp,
+            "force_freq_hz": rng.uniform(freq_hz[0], freq_hz[1]),
             "force_phase_rad": rng.uniform(0, 2 * math.pi), **explore}
 
 
@@ -214,7 +231,8 @@ def plan_sma(sizes: ProfileSizes, seed: int, variant: DataVariant = _PAPER) -> l
         # the validation episode explores like the first training one
         explore = variant.params(i if split == "train" else variant.explore_every - 1)
         params = {"x_m": rng.uniform(0.40, 0.50), "y_m": rng.uniform(-0.3, 0.3),
-                  "duration_s": sizes.sma_duration_s, **_exaggerated_force(rng, explore)}
+                  "duration_s": sizes.sma_duration_s,
+                  **_exaggerated_force(rng, explore, variant.force_freq_hz)}
         plans.append(EpisodePlan(f"sma_{i:03d}", split, "static", s, params))
     return plans
 
@@ -237,7 +255,7 @@ def plan_dma(sizes: ProfileSizes, seed: int, variant: DataVariant = _PAPER,
             explore = variant.params(i - n_tr)
         params = {"amplitude_m": amplitude, "freq_hz": float(v_peak) / (2 * math.pi * amplitude),
                   "peak_speed_mps": float(v_peak), "duration_s": dur,
-                  **_exaggerated_force(rng, explore)}
+                  **_exaggerated_force(rng, explore, variant.force_freq_hz)}
         plans.append(EpisodePlan(name, split, "sine", s, params))
     return plans
 

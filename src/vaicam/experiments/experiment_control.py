@@ -33,7 +33,7 @@ from vaicam.control.phases import LINE
 from vaicam.data.episodes import load_dataset
 from vaicam.data.protocols import EpisodePlan
 from vaicam.errors import ConfigError
-from vaicam.io import atomic_write_json, sha256_file
+from vaicam.io import atomic_write_json, atomic_write_text, sha256_file
 from vaicam.registry import NAMES, controller_info, file_stem, is_plugin_name, layout_of
 
 CONTROLLERS = ("dfc", "dfc_tuned", "oracle", "vaicam")
@@ -330,7 +330,8 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
                            out_dir: str | Path, cfg=None, workers: int | None = None,
                            progress: bool = True, controllers=CONTROLLERS,
                            executor=None, group_size: int = LOCKSTEP_GROUP,
-                           reuse_from: str | Path | None = None) -> dict[str, Any]:
+                           reuse_from: str | Path | None = None,
+                           force_freq_hz: float | None = None) -> dict[str, Any]:
     """Run every controller on every test trajectory and write the Experiment II outputs.
 
     ``group_size``: test lines of one speed simulated in lock-step per task (their
@@ -339,7 +340,9 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     controllers' episode caches to share (the ``explore`` variant's run reuses the
     paper variant's ``dfc_tuned`` episodes; they do not depend on a model).
     ``controllers``: built-ins of :data:`CONTROLLERS` and plug-ins; ``sma_dir`` /
-    ``dma_dir`` may be None when no controller needs that model.
+    ``dma_dir`` may be None when no controller needs that model. ``force_freq_hz``: every
+    test line with its force sine at this frequency instead of its own (mean, amplitude
+    and phase kept; the ``--force-freqs`` variant, :func:`run_force_freqs`).
     """
     from vaicam.experiments.models import variant_label
     from vaicam.experiments.report import write_control_outputs
@@ -353,12 +356,17 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     base = cfg or from_dict(ds.manifest["config"], default_config())
     cfg_d = to_dict(base)
     plans = [EpisodePlan.from_dict(e["params"]) for e in ds.episodes("test")]
+    if force_freq_hz is not None:
+        plans = [EpisodePlan(p.name, p.split, p.motion, p.seed,
+                             {**p.params, "force_freq_hz": float(force_freq_hz)})
+                 for p in plans]
     trace_plan = next((p.name for p in plans
                        if abs(p.params["speed_mps"] - TRACE_SPEED_MPS) < 1e-9), None)
     # The test set *is* the DFC executing every test trajectory: when the config
     # is the one the dataset was collected with, reuse those runs instead of
     # simulating them again (same references, seeds and code path).
-    reuse_dfc = "dfc" in controllers and ds.manifest["config"] == cfg_d
+    reuse_dfc = ("dfc" in controllers and ds.manifest["config"] == cfg_d
+                 and force_freq_hz is None)
     tasks, index = _tasks(plans, controllers, models, cfg_d, out, trace_plan, group_size,
                           reuse_dfc, Path(reuse_from) if reuse_from is not None else None)
     # Longest groups first (the 0.01 m/s lines take 120 s each): balances the workers.
@@ -377,7 +385,8 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     control = write_control_outputs(out, speeds, {c: [cell["rmse_n"] for cell in cells[c]]
                                                   for c in controllers},
                                     trace if len(trace) > 2 else None, counts=counts,
-                                    data_variant=label)
+                                    data_variant=label, plant_hardware=base.plant.hardware,
+                                    rmse_true_n=nets_extra["rmse_true_n"])
     control["fallback_fraction"] = {c: float(np.mean(fallback[c])) for c in controllers}
     control["nonfinite_commands"] = nonfinite
     control["episodes_ended_early"] = {c: sum(counts[c]["ended_early"]) for c in controllers}
@@ -386,6 +395,80 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     control["rmse_true_n"] = nets_extra["rmse_true_n"]
     control["sensor_hold_steps"] = nets_extra["sensor_hold_steps"]
     control["safety_nets"] = nets_extra["safety_nets"]
+    if force_freq_hz is not None:
+        control["force_freq_hz"] = float(force_freq_hz)
     atomic_write_json(out / "control.json", control)
     watch.write(out)               # out/provenance.json: code, libraries, machine, time
     return control
+
+
+#: The faster force references of the ``--force-freqs`` variant [Hz] (ORACLE's public
+#: code trains on force sines up to 5 Hz; the test set's own are 0.1-0.5 Hz).
+FORCE_FREQS_HZ = (1.0, 2.0, 5.0)
+
+
+def freq_folder(f_hz: float) -> str:
+    """The subfolder of one frequency of the ``--force-freqs`` variant."""
+    return f"f{f_hz:g}hz"
+
+
+def run_force_freqs(sma_dir, dma_dir, test_dir, out_dir, freqs=FORCE_FREQS_HZ, cfg=None,
+                    **kw) -> dict[str, Any]:
+    """Experiment II's ``--force-freqs`` variant: the test lines once per frequency of
+    ``freqs`` (``OUT/f<f>hz/``, each a full Experiment II), and a summary
+    (``force_freqs.json``, ``table_force_freqs.md``): per frequency and controller the
+    mean over the speeds of the RMSE against the true and the measured force, and at how
+    many speeds VAICAM beats each DFC (true force)."""
+    from vaicam.experiments.report import plant_line
+
+    out = Path(out_dir)
+    freqs = tuple(float(f) for f in freqs)
+    if not freqs or not all(np.isfinite(f) and 0.0 < f <= 50.0 for f in freqs):
+        raise ConfigError(f"--force-freqs must be frequencies in (0, 50] Hz, got {freqs}")
+    per = {f: run_experiment_control(sma_dir, dma_dir, test_dir, out / freq_folder(f),
+                                     cfg=cfg, force_freq_hz=f, **kw) for f in freqs}
+    first = next(iter(per.values()))
+    ctrls = list(first["rmse_n"])
+
+    def mean(xs):
+        vals = [x for x in xs if x is not None]
+        return float(np.mean(vals)) if vals else None
+
+    def wins(base, learned):
+        pairs = [(b, v) for b, v in zip(base, learned, strict=True)
+                 if b is not None and v is not None]
+        return [sum(v < b for b, v in pairs), len(pairs)]
+
+    summary = {"freqs_hz": list(freqs), "controllers": ctrls,
+               "plant_hardware": first.get("plant_hardware", "ideal"),
+               "data_variant": first.get("data_variant"),
+               "speeds_mps": first["speeds_mps"],
+               "rmse_true_mean_n": {c: [mean(per[f]["rmse_true_n"][c]) for f in freqs]
+                                    for c in ctrls},
+               "rmse_mean_n": {c: [mean(per[f]["rmse_n"][c]) for f in freqs] for c in ctrls},
+               "vaicam_wins_true": {c: [wins(per[f]["rmse_true_n"][c],
+                                             per[f]["rmse_true_n"]["vaicam"]) for f in freqs]
+                                    for c in ctrls if c != "vaicam" and "vaicam" in ctrls}}
+    atomic_write_json(out / "force_freqs.json", summary)
+    head = ["force sine [Hz]", *(f"{c} true / measured [N]" for c in ctrls),
+            *(f"VAICAM < {c} (true), speeds" for c in summary["vaicam_wins_true"])]
+    rows = []
+    for i, f in enumerate(freqs):
+        cells = [f"{f:g}"] + [f"{_f3(summary['rmse_true_mean_n'][c][i])} / "
+                              f"{_f3(summary['rmse_mean_n'][c][i])}" for c in ctrls]
+        cells += [f"{w[i][0]}/{w[i][1]}" for w in summary["vaicam_wins_true"].values()]
+        rows.append("| " + " | ".join(cells) + " |")
+    text = ("Experiment II on faster force references: every test line with its force sine "
+            "at the frequency of the row (its mean, amplitude and phase kept); RMSE mean "
+            "over the speeds (per speed: `" + "`, `".join(freq_folder(f) for f in freqs)
+            + "/table_control.md`). " + plant_line(summary["plant_hardware"])
+            + f" Models: data variant {summary['data_variant']}.\n\n"
+            + "| " + " | ".join(head) + " |\n|" + "---|" * len(head) + "\n"
+            + "\n".join(rows) + "\n")
+    atomic_write_text(out / "table_force_freqs.md", text)
+    summary["markdown"] = text
+    return summary
+
+
+def _f3(x) -> str:
+    return "–" if x is None else f"{x:.3g}"

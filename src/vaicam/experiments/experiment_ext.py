@@ -176,6 +176,7 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, *,
         workers, progress, executor)
     ext = summarize(index, results, controllers, surfaces, (sizes or EXT_SIZES[profile]).speeds)
     ext["profile"] = profile
+    ext["plant_hardware"] = cfg.plant.hardware
     if sizes is not None:
         ext["reduced"] = {"speeds_mps": list(sizes.speeds), "per_speed": sizes.per_speed}
     ext["models"] = {k: str(v) for k, v in mdirs.items()}
@@ -275,34 +276,40 @@ def _fmt(x) -> str:
     return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3g}"
 
 
-def _cell(r: dict[str, list], i: int) -> str:
+def _cell(r: dict[str, list], i: int, true_first: bool = False) -> str:
     early = r.get("ended_early", [0] * (i + 1))[i]
     one = r.get("n", [None] * (i + 1))[i] == 1          # one episode: no spread to show
     txt = ("–" if r["mean"][i] is None else f"{_fmt(r['mean'][i])} (n=1)" if one
            else f"{_fmt(r['mean'][i])} ± {_fmt(r['std'][i])}")
+    if true_first:                      # fci: the true force leads, the measured beside
+        txt = f"{_fmt(r.get('mean_true', [None] * (i + 1))[i])} / {txt}"
     return txt + (f" ({early} ended early)" if early else "")
 
 
 def extensions_table_markdown(ext: dict[str, Any]) -> str:
     """One table per surface: RMSE mean ± std per controller and speed, and the ratios."""
     from vaicam.experiments.cells import EARLY_RULE, n_note
+    from vaicam.experiments.report import plant_line
 
     ctrls = ext["controllers"]
-    lines = []
+    fci = ext.get("plant_hardware") == "fci"
+    lines = [plant_line(ext.get("plant_hardware"))
+             + (" Each cell: RMSE against the true contact force / against the reading the "
+                "controller used (mean ± std)." if fci else ""), ""]
     for s in ext["surfaces"]:
         lines += [f"### Surface `{s}` ({ext['surface_notes'].get(s, '')})", "",
                   "| v [m/s] | " + " | ".join(ctrls)
                   + " | n per cell | VAICAM / perfect | VAICAM+ / VAICAM |",
                   "|---|" + "---|" * (len(ctrls) + 3)]
         for i, v in enumerate(ext["speeds_mps"]):
-            cells = [_cell(ext["rmse_n"][c][s], i) for c in ctrls]
+            cells = [_cell(ext["rmse_n"][c][s], i, fci) for c in ctrls]
             ns = n_note({c: {"n": ext["rmse_n"][c][s].get("n", [None] * (i + 1))[i]}
                          for c in ctrls})
             rb = (ext.get("ratio_vaicam_over_perfect") or {}).get(s, [None] * (i + 1))[i]
             rp = (ext.get("ratio_vaicam_plus_over_vaicam") or {}).get(s, [None] * (i + 1))[i]
             lines.append(f"| {v:g} | " + " | ".join(cells) + f" | {ns} | "
                          f"{_fmt(rb)} | {_fmt(rp)} |")
-        lines += _true_force_lines(ext, s, ctrls)
+        lines += [] if fci else _true_force_lines(ext, s, ctrls)
         fb = [f"{c} {100 * ext['fallback_fraction'][c][s]:.0f} %" for c in ctrls
               if layout_of(c) is not None or c == "perfect" or is_plugin_name(c)]
         if fb:

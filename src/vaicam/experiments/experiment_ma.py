@@ -307,6 +307,8 @@ def run_experiment_ma(sma_dir: str | Path, dma_dir: str | Path, test_dir: str | 
                                   for k in ("sma", "dma", "plant")},
                           slope_info={"delta_m": delta, "probe_every": PROBE_EVERY,
                                       "lines_per_speed": slope_lines_per_speed},
-                          data_variant=variant_label({"sma": sma_dir, "dma": dma_dir}))
+                          data_variant=variant_label({"sma": sma_dir, "dma": dma_dir}),
+                          plant_hardware=ds.manifest["config"].get("plant", {})
+                          .get("hardware", "ideal"))
     watch.write(out_dir)           # out_dir/provenance.json: code, libraries, machine, time
     return ma

@@ -28,6 +28,9 @@ from vaicam.io import atomic_write_text
 
 MARK_START = "<!-- headline:start -->"
 MARK_END = "<!-- headline:end -->"
+#: The markers of each plant profile's block (``results.json``'s ``plant_hardware``).
+MARKS = {"ideal": (MARK_START, MARK_END),
+         "fci": ("<!-- headline-fci:start -->", "<!-- headline-fci:end -->")}
 #: The controllers of the table: (key, header, in the paper).
 COLUMNS = (("dfc", "DFC (paper)", True), ("dfc_tuned", "DFC tuned", False),
            ("oracle", "ORACLE", True), ("vaicam", "VAICAM", True))
@@ -126,8 +129,43 @@ def _source_line(results: Mapping[str, Any], run_label: str) -> str:
             f"({', '.join(bits)}); do not edit by hand.")
 
 
+def fci_markdown(results: Mapping[str, Any], run_label: str = "DIR") -> str:
+    """The ``fci`` plant's headline block: Experiment II per speed, the RMSE against the
+    true contact force / against the reading (delayed and filtered on this plant), for
+    each controller of the run, and VAICAM's wins on the true force."""
+    control = results["control"]
+    speeds = [float(v) for v in control["speeds_mps"]]
+    cols = _columns(control)
+    true, meas = control.get("rmse_true_n") or {}, control["rmse_n"]
+    header = ["v [m/s]"] + [f"{name} [N] true / measured" for _, name, _ in cols]
+    rows = []
+    for i, v in enumerate(speeds):
+        rows.append("| " + " | ".join([f"{v:g}"] + [
+            f"{_f(true.get(k, [None] * len(speeds))[i])} / {_f(meas[k][i])}"
+            for k, _, _ in cols]) + " |")
+    rows.append("| " + " | ".join(["**mean**"] + [
+        f"**{_f(_mean(true.get(k, [])))} / {_f(_mean(meas[k]))}**" for k, _, _ in cols]) + " |")
+    bits = [f"{name} at {_wins(true[k], true['vaicam'])} speeds" for k, name, _ in cols
+            if k != "vaicam" and k in true and "vaicam" in true]
+    n = (control.get("n_traj") or {}).get("vaicam") or []
+    lines = ["On the `fci` plant (a Panda through libfranka's FCI with a Bota F/T sensor: "
+             "the torque one tick later through a 100 Hz filter, ~2 % lost cycles, the F/T "
+             "reading one period later through the sensor's filter), Experiment II, mean over "
+             f"{min(n) if n else '?'} test lines per speed; DFC tuned = `vaicam tune-dfc "
+             "--plant fci`'s gains:", "", "| " + " | ".join(header) + " |",
+             "|" + "---|" * len(header), *rows, ""]
+    if bits:
+        lines += ["On the true force VAICAM has a lower RMSE than " + ", than ".join(bits)
+                  + ".", ""]
+    lines.append(_source_line(results, run_label))
+    return "\n".join(lines) + "\n"
+
+
 def headline_markdown(results: Mapping[str, Any], run_label: str = "DIR") -> str:
-    """The headline block: Experiment II per speed, paper / ours, and the tuned DFC."""
+    """The headline block: Experiment II per speed, paper / ours, and the tuned DFC (a run
+    on the ``fci`` plant: :func:`fci_markdown`)."""
+    if results.get("plant_hardware") == "fci":
+        return fci_markdown(results, run_label)
     control = results["control"]
     speeds = [float(v) for v in control["speeds_mps"]]
     cols = _columns(control)
@@ -148,8 +186,10 @@ def headline_markdown(results: Mapping[str, Any], run_label: str = "DIR") -> str
     return "\n".join(lines) + "\n"
 
 
-def replace_block(readme: str | Path, block: str) -> None:
-    """Put ``block`` between the README's headline markers (atomically: temp + rename)."""
+def replace_block(readme: str | Path, block: str, plant: str = "ideal") -> None:
+    """Put ``block`` between the README's headline markers of plant profile ``plant``
+    (:data:`MARKS`; atomically: temp + rename)."""
+    MARK_START, MARK_END = MARKS[plant]  # noqa: N806 - the markers of this profile
     path = Path(readme)
     try:
         text = path.read_text()

@@ -221,6 +221,21 @@ def variant_line(data_variant: str | None) -> str:
     return f"Training-data variant: `{data_variant}`{what}."
 
 
+#: What each plant profile is, in a table caption (``plant.hardware``).
+PLANT_NOTES = {"ideal": "the paper's idealised plant: torque in the period it is computed, "
+                        "the F/T reading one sample old, unfiltered, no command lost",
+               "fci": "a Panda through libfranka's FCI with a Bota F/T sensor: the torque "
+                      "one tick later through a 100 Hz filter, ~2 % lost cycles, the F/T "
+                      "reading one period later than on ideal through the sensor's "
+                      "2-sample average (-3 dB at 250 Hz)"}
+
+
+def plant_line(hardware: str | None) -> str:
+    """The caption sentence naming the plant a table was measured on."""
+    hw = hardware or "ideal"
+    return f"Plant: `{hw}` ({PLANT_NOTES.get(hw, 'unknown profile')})."
+
+
 def ma_table_markdown(ma: Mapping[str, Any]) -> str:
     """Experiment I table (paper layout, the paper's figures beside ours): per speed the
     models' and persistence's next-force RMSE, η, and the one-step action slopes."""
@@ -263,7 +278,8 @@ def _ma_caption(ma: Mapping[str, Any]) -> str:
     return ("Average next-force RMSE of the static (SMA) and dynamic (DMA) model "
             "approximators across trajectories (mean ± std); η = SMA / DMA; persistence = "
             "the trivial reference f(k+1) = f(k)." + slope + " "
-            + variant_line(ma.get("data_variant")) + "\n\n")
+            + variant_line(ma.get("data_variant")) + " "
+            + plant_line(ma.get("plant_hardware")) + "\n\n")
 
 
 def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
@@ -272,7 +288,8 @@ def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
                      persistence_per_traj: Sequence[Sequence[float]] | None = None,
                      slopes: Mapping[str, Sequence[Sequence[float]]] | None = None,
                      slope_info: Mapping[str, Any] | None = None,
-                     data_variant: str | None = None) -> dict[str, Any]:
+                     data_variant: str | None = None,
+                     plant_hardware: str = "ideal") -> dict[str, Any]:
     """Write the Experiment I outputs: ``table_ma.csv/.md``, the figure and ``ma.json``.
 
     Args:
@@ -285,6 +302,8 @@ def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
             probed states}`` (optional); ``slope_info``: how they were measured
             (``delta_m``, ``probe_every`` [steps], ``lines_per_speed``).
         data_variant: The models' training-data variant (the label every table carries).
+        plant_hardware: The plant profile the lines ran on (``plant.hardware``; named in
+            the caption, kept in ``ma.json``).
 
     Returns:
         The ``ma.json`` dict: ``speeds_mps, rmse_sma_n, rmse_dma_n, std_sma_n,
@@ -299,7 +318,8 @@ def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
     dma, dma_std, n_dma = _stats("DMA", speeds, rmse_dma_per_traj)
     ma = {"speeds_mps": speeds, "rmse_sma_n": sma, "rmse_dma_n": dma, "std_sma_n": sma_std,
           "std_dma_n": dma_std, "eta": [_ratio(s, d) for s, d in zip(sma, dma, strict=True)],
-          "n_traj": {"sma": n_sma, "dma": n_dma}, "data_variant": data_variant}
+          "n_traj": {"sma": n_sma, "dma": n_dma}, "data_variant": data_variant,
+          "plant_hardware": plant_hardware}
     if persistence_per_traj is not None:
         pers, pers_std, _ = _stats("persistence", speeds, persistence_per_traj)
         ma.update(rmse_persistence_n=pers, std_persistence_n=pers_std)
@@ -406,7 +426,10 @@ def _count_cells(control: Mapping[str, Any], ctrls: Sequence[str], i: int) -> li
 def control_table_markdown(control: Mapping[str, Any]) -> str:
     """Experiment II table (paper layout, the paper's figures beside ours): the paper's DFC
     and the tuned DFC, ORACLE and VAICAM; η against each DFC and ORACLE; per row the
-    episodes in each mean and those that ended early or lost contact."""
+    episodes in each mean and those that ended early or lost contact. On the ``fci``
+    plant the true-force RMSE leads (:func:`_true_first_table`)."""
+    if control.get("plant_hardware") == "fci" and control.get("rmse_true_n"):
+        return _true_first_table(control)
     ctrls = _controller_order(list(control["rmse_n"]))
     shown = _controller_order(list(PAPER_CONTROLLERS) + ctrls)
     etas = _eta_columns(control)
@@ -432,6 +455,28 @@ def control_table_markdown(control: Mapping[str, Any]) -> str:
                                                                          "eta_oracle")]
         rows.append(cells)
     return _md_table(header, rows) + _true_force_table(control, ctrls)
+
+
+def _true_first_table(control: Mapping[str, Any]) -> str:
+    """The ``fci`` plant's Experiment II table: per controller the RMSE against the true
+    contact force, then the measured one (mean over the cell's trajectories), η on the
+    true force, the cell counts (the paper's Gazebo figures are left out: another plant)."""
+    ctrls = _controller_order(list(control["rmse_n"]))
+    true = control["rmse_true_n"]
+    v_true = true.get("vaicam")
+    etas = [c for c in ("dfc", "dfc_tuned", "oracle") if c in true and v_true is not None]
+    header = ["Velocity [m/s]", *(f"{_label(c)} true / measured [N]" for c in ctrls),
+              *(f"η {_label(c)} (true)" for c in etas)]
+    if control.get("counts"):
+        header += ["n per cell", "ended early / lost contact"]
+    rows = []
+    for i, v in enumerate(control["speeds_mps"]):
+        cells = [_fmt(v)] + [f"{_fmt(true.get(c, [None] * (i + 1))[i])} / "
+                             f"{_fmt(control['rmse_n'][c][i])}" for c in ctrls]
+        cells += [_fmt(_ratio(true[c][i], v_true[i])) for c in etas]
+        cells += _count_cells(control, ctrls, i)
+        rows.append(cells)
+    return _md_table(header, rows)
 
 
 def _true_force_table(control: Mapping[str, Any], ctrls: Sequence[str]) -> str:
@@ -463,14 +508,21 @@ def control_caption(control: Mapping[str, Any]) -> str:
     return ("Average force-tracking RMSE across trajectories (mean ± std). DFC (paper) = "
             "the paper's DFC with the paper's gains, η DFC (paper) = DFC (paper) / VAICAM"
             + tuned + "; η ORACLE = ORACLE / VAICAM; η > 1 favours VAICAM. "
-            + EARLY_RULE + " " + variant_line(control.get("data_variant")) + "\n\n")
+            + EARLY_RULE + " " + variant_line(control.get("data_variant")) + " "
+            + plant_line(control.get("plant_hardware"))
+            + (" Each cell: RMSE against the true contact force / against the reading "
+               "the controller used (delayed and filtered on this plant); η on the true "
+               "force." if control.get("plant_hardware") == "fci" else "") + "\n\n")
 
 
 def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
                           rmse_per_traj: Mapping[str, Sequence[Sequence[float]]],
                           trace: Mapping[str, Any] | None = None,
                           counts: Mapping[str, Mapping[str, Sequence[int]]] | None = None,
-                          data_variant: str | None = None) -> dict[str, Any]:
+                          data_variant: str | None = None,
+                          plant_hardware: str = "ideal",
+                          rmse_true_n: Mapping[str, Sequence[float | None]] | None = None,
+                          ) -> dict[str, Any]:
     """Write the Experiment II outputs: ``table_control.csv/.md``, figures, ``control.json``.
 
     Args:
@@ -486,6 +538,9 @@ def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
         counts: Optional, per controller, per-speed lists ``ended_early``,
             ``lost_contact``, ``no_window`` and ``n`` (the cell rule's counts).
         data_variant: The models' training-data variant (the label every table carries).
+        plant_hardware: The plant profile (``plant.hardware``): named in the caption; on
+            ``fci`` the table leads with ``rmse_true_n`` (per controller, per speed: the
+            mean RMSE against the true contact force).
 
     Returns:
         The ``control.json`` dict: ``speeds_mps``, ``rmse_n`` and ``std_n``
@@ -509,7 +564,10 @@ def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
 
     control = {"speeds_mps": speeds, "rmse_n": rmse, "std_n": {c: stats[c][1] for c in ctrls},
                "eta_dfc": eta("dfc"), "eta_oracle": eta("oracle"),
-               "n_traj": {c: stats[c][2] for c in ctrls}, "data_variant": data_variant}
+               "n_traj": {c: stats[c][2] for c in ctrls}, "data_variant": data_variant,
+               "plant_hardware": plant_hardware}
+    if rmse_true_n is not None:
+        control["rmse_true_n"] = {c: list(rmse_true_n[c]) for c in ctrls if c in rmse_true_n}
     if "dfc_tuned" in rmse:
         control["eta_dfc_tuned"] = eta("dfc_tuned")
     if counts is not None:
@@ -881,7 +939,9 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
                  "(config.json)</summary>\n\n```json\n" + config_json + "\n```\n\n</details>\n")
     atomic_write_text(out / "report.md", "\n".join(parts))
     atomic_write_json(out / "results.json",
-                      {"profile": profile, "data_variant": variant, "ma": ma,
+                      {"profile": profile, "data_variant": variant,
+                       "plant_hardware": (config.get("plant") or {}).get("hardware", "ideal"),
+                       "ma": ma,
                        "control": control, "variants": dict(variants or {}),
                        "timing_s": {k: float(v) for k, v in timing_s.items()},
                        "provenance": prov})

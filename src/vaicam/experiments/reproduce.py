@@ -7,7 +7,14 @@ Stages (each skipped when its outputs are complete and verified):
     train_models (SMA and DMA)              -> DIR/models/{sma,dma}/
     experiment_ma                           -> DIR/ma/
     experiment_control                      -> DIR/control/  (per-episode cache)
+    plant_limits                            -> DIR/plant/  (stability limit, DFC bandwidths)
+    [experiment_extensions_fci]             -> DIR/extensions/  (plant.hardware = "fci":
+                                               a reduced Experiment III, VAICAM-M and the
+                                               perfect model beside the tuned DFC)
     report                                  -> DIR/report.md, DIR/results.json
+
+The plant profile (``plant.hardware``, ``--plant``) is part of the config: every stage
+runs on it, and the reports and ``results.json`` name it (``plant_hardware``).
 
 The training data are recorded with the data variant ``variant`` (default
 ``paper``: the base controller only, as the paper's Training Procedure says;
@@ -105,10 +112,13 @@ def _variant_stages(timer: _Timer, root: Path, prefix: str, profile: str, seed: 
 def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None = None,
               fresh: bool = False, cfg: VaicamConfig | None = None, progress: bool = True,
               executor=None, extensions: bool = False,
-              variant: str = DEFAULT_DATA_VARIANT) -> dict[str, Any]:
+              variant: str = DEFAULT_DATA_VARIANT,
+              force_freqs: tuple[float, ...] | None = None) -> dict[str, Any]:
     """Run (or resume) the study on the training-data ``variant`` (default ``paper``: the
     paper's protocol). ``extensions`` adds Experiment III (DIR/extensions/) and every
     other data variant's Experiments I and II (DIR/<variant>/, on the same test set).
+    ``force_freqs``: also Experiment II on faster force references (DIR/force_freqs/),
+    with models trained on the ``fast`` data variant (DIR/fast/), which covers them.
 
     ``out`` is locked while the study runs (:func:`vaicam.io.output_folder`): a second
     process on the same folder fails at once; ``fresh`` empties it under the lock.
@@ -122,12 +132,13 @@ def reproduce(profile: str, out: str | Path, seed: int = 0, workers: int | None 
                 if child.name != LOCK_FILE:
                     shutil.rmtree(child) if child.is_dir() else child.unlink()
         return _reproduce(profile, out, seed, workers, cfg, progress, executor, extensions,
-                          variant)
+                          variant, force_freqs)
 
 
 def _reproduce(profile: str, out: Path, seed: int, workers: int | None,
                cfg: VaicamConfig | None, progress: bool, executor,
-               extensions: bool, variant: str) -> dict[str, Any]:
+               extensions: bool, variant: str,
+               force_freqs: tuple[float, ...] | None = None) -> dict[str, Any]:
     from vaicam.experiments.argmin import load_section
     from vaicam.io import sha256_file
 
@@ -148,13 +159,23 @@ def _reproduce(profile: str, out: Path, seed: int, workers: int | None,
     subs, extra = ["ma", "control"], []
     others: dict[str, dict[str, Any]] = {}
     if extensions:
-        for other in (v for v in DATA_VARIANTS if v != variant):
+        for other in (v for v, row in DATA_VARIANTS.items()
+                      if v != variant and row.in_extensions):
             o_ma, o_ctrl, _ = _variant_stages(timer, out / other, f"{other}/", profile, seed,
                                               other, test_dir, cfg, run_kw,
                                               reuse_from=out / "control")
             others[other] = {"ma": o_ma, "control": o_ctrl}
         extra += _extensions_stage(timer, out, profile, seed, cfg, models, variant, run_kw)
         subs.append("extensions")
+    elif cfg.plant.hardware == "fci":
+        extra += _extensions_stage(timer, out, profile, seed, cfg, models, variant, run_kw,
+                                   reduced=True)
+        subs.append("extensions")
+    if force_freqs:
+        extra.append(_force_freqs_stage(timer, out, profile, seed, cfg, force_freqs,
+                                        test_dir, run_kw))
+        subs.append("force_freqs")
+    extra.insert(0, _plant_stage(timer, out, cfg))
     for sub in subs:  # figures next to report.md
         for fig in (out / sub).glob("*.png"):
             shutil.copyfile(fig, out / fig.name)
@@ -172,18 +193,93 @@ def _reproduce(profile: str, out: Path, seed: int, workers: int | None,
     return json.loads((out / "results.json").read_text())
 
 
+#: The reduced Experiment III of a run on the ``fci`` plant: VAICAM-M on both DFCs and
+#: the perfect model beside the tuned DFC, on the default table.
+FCI_EXT_CONTROLLERS = ("dfc_tuned", "vaicam_m", "vaicam_m_tuned", "perfect")
+
+
+def fci_ext_sizes(profile: str):
+    """The reduced Experiment III's lines: the profile's Experiment III speeds, at most
+    two lines each (paper; quick: its one)."""
+    from vaicam.experiments.experiment_ext import EXT_SIZES, ExtSizes
+
+    sz = EXT_SIZES.get(profile, EXT_SIZES["quick"])
+    return ExtSizes(sz.speeds, min(sz.per_speed, 2))
+
+
 def _extensions_stage(timer: _Timer, out: Path, profile: str, seed: int, cfg: VaicamConfig,
-                      models: dict[str, Path], variant: str, run_kw: dict) -> list[str]:
-    """Experiment III (DIR/extensions/) on the main variant's models; its report section."""
+                      models: dict[str, Path], variant: str, run_kw: dict,
+                      reduced: bool = False) -> list[str]:
+    """Experiment III (DIR/extensions/) on the main variant's models (``reduced``: the
+    ``fci`` run's :data:`FCI_EXT_CONTROLLERS` on the default table); its report section."""
     from vaicam.experiments.experiment_ext import run_experiment_extensions
 
     ext_json = out / "extensions" / "extensions.json"
-    key = _inputs_key(models, out / "data" / "test", cfg, variant)
-    timer.run("experiment_extensions", _stage_done(out / "extensions", ext_json, key),
+    key = {**_inputs_key(models, out / "data" / "test", cfg, variant), "reduced": reduced}
+    kw = ({"controllers": FCI_EXT_CONTROLLERS, "surfaces": ["default"],
+           "sizes": fci_ext_sizes(profile), "quality": False} if reduced else {})
+    timer.run("experiment_extensions" + ("_fci" if reduced else ""),
+              _stage_done(out / "extensions", ext_json, key),
               lambda: _mark(out / "extensions", key, run_experiment_extensions(
                   profile, out / "extensions", cfg=cfg, models=models, seed=seed,
-                  variant=variant, **run_kw)))
+                  variant=variant, **kw, **run_kw)))
     return [_extensions_section(json.loads(ext_json.read_text()))]
+
+
+def _force_freqs_stage(timer: _Timer, out: Path, profile: str, seed: int,
+                       cfg: VaicamConfig, freqs: tuple[float, ...], test_dir: Path,
+                       run_kw: dict) -> str:
+    """Experiment II on faster force references (DIR/force_freqs/) with SMA and DMA models
+    of the ``fast`` data variant (DIR/fast/: training force sines up to 5 Hz)."""
+    from vaicam.experiments.experiment_control import run_force_freqs
+    from vaicam.experiments.models import ensure_models
+
+    models = ensure_models(out / "fast", ("sma", "dma"), profile, cfg, seed=seed,
+                           variant="fast", **run_kw)
+    path = out / "force_freqs" / "force_freqs.json"
+    key = {**_inputs_key(models, test_dir, cfg, "fast"), "freqs_hz": [float(f) for f in freqs]}
+    timer.run("experiment_force_freqs", _stage_done(out / "force_freqs", path, key),
+              lambda: _mark(out / "force_freqs", key, run_force_freqs(
+                  models["sma"], models["dma"], test_dir, out / "force_freqs", freqs, cfg=cfg,
+                  **run_kw)))
+    text = (out / "force_freqs" / "table_force_freqs.md").read_text()
+    return "## Experiment II on faster force references (`--force-freqs`)\n\n" + text
+
+
+def _plant_stage(timer: _Timer, out: Path, cfg: VaicamConfig) -> str:
+    """The plant's limits (DIR/plant/plant.json): the DFC stability limit on static
+    contact, measured and analytic, and the closed force loop's -3 dB bandwidth of both
+    DFCs (:mod:`vaicam.experiments.stability`, :mod:`vaicam.experiments.bandwidth`)."""
+    path = out / "plant" / "plant.json"
+    key = {"config": to_dict(cfg)}
+
+    def run() -> dict[str, Any]:
+        from vaicam.experiments.bandwidth import bandwidth_report
+        from vaicam.experiments.stability import stability_report
+
+        hw = cfg.plant.hardware
+        rep = {"plant_hardware": hw, "stability": stability_report((hw,), cfg),
+               "bandwidth": bandwidth_report(cfg, (hw,))}
+        atomic_write_json(path, rep)
+        return _mark(out / "plant", key, rep)
+
+    timer.run("plant_limits", _stage_done(out / "plant", path, key), run)
+    return _plant_section(json.loads(path.read_text()))
+
+
+def _plant_section(rep: dict[str, Any]) -> str:
+    from vaicam.experiments.bandwidth import to_markdown as bw_md
+    from vaicam.experiments.report import plant_line
+    from vaicam.experiments.stability import to_markdown as st_md
+
+    return ("## The plant's limits\n\n" + plant_line(rep["plant_hardware"]) + "\n\n"
+            "Stability of the DFC loop on static contact: the largest integral gain whose "
+            "response decays (bisected on static episodes, F/T noise off), beside the gain "
+            "margin of the loop integrator + delay + filters from the same parameters "
+            "(sampled and continuous; `vaicam stability`, docs/design.md section 23):\n\n"
+            + st_md(rep["stability"]) + "\nClosed force loop: the -3 dB frequency of the "
+            "true contact force over a 2 N force sine on static contact, per DFC "
+            "(`plant/plant.json`):\n\n" + bw_md(rep["bandwidth"]))
 
 
 def _inputs_key(models: dict[str, Path], test_dir: Path, cfg: VaicamConfig,
@@ -235,7 +331,17 @@ def _models_section(models: dict[str, Path]) -> str:
 
 def _extensions_section(ext: dict[str, Any]) -> str:
     from vaicam.experiments.experiment_ext import extensions_table_markdown
+    from vaicam.experiments.report import plant_line
 
+    if ext.get("reduced") and ext.get("plant_hardware") == "fci":
+        return ("## Experiment III, reduced: VAICAM-M and the perfect model on the fci plant"
+                "\n\n" + plant_line("fci") + " Force-tracking RMSE [N] over the line "
+                "segment, mean ± std per speed; VAICAM-M = VAICAM on the Markov model "
+                "(`dma_hist`: the command increment and a one-step history as inputs, "
+                "`mixed` data), on the paper's DFC and on the tuned DFC; `perfect` = the "
+                "same optimizer with the simulator as its noise-free one-step model. See "
+                "`extensions/extensions.json`.\n\n" + extensions_table_markdown(ext)
+                + "\n![Experiment III RMSE](fig_extensions_rmse.png)\n")
     return ("## Experiment III: beyond the paper (one-step perfect model, tuned DFC, "
             "idealised hybrid baseline, VAICAM+, DMA-P, unseen and variable surfaces)\n\n"
             "Force-tracking RMSE [N] over the line segment, mean ± std per speed, on the "
