@@ -119,8 +119,8 @@ class PlantConfig:
                                         "seeded per episode")
     fci_lost_cycles_abort: int = _f(20, lo=1, hi=1000,
                                     doc="'fci': this many lost commands in a row stop the "
-                                        "robot (communication_constraints_violation, SPEC.md "
-                                        "section 9); the episode ends")
+                                        "robot (communication_constraints_violation; Polymetis "
+                                        "troubleshooting docs); the episode ends")
     ft_sensor_latency_s: float = _f(0.001, lo=0.0, hi=0.01,
                                     doc="[s] 'fci': transport latency of the F/T sample beyond "
                                         "the one-period structure of the plant, rounded up to "

@@ -9,8 +9,8 @@ frequency is the first ``f`` of a doubling scan, from a quarter of the integrato
 ``k ki / (2 pi)``, with a true-force gain under 1/sqrt(2), refined by bisection on
 log f (``steps``). F/T noise stays on (the plant as it is), the seed fixed.
 
-A ~10 Hz (-3 dB) force-control bandwidth is quoted for the Panda (SPEC.md section 9,
-unverified); this measures what the simulated plant gives each DFC.
+A ~10 Hz (-3 dB) force-control bandwidth is quoted for the Panda (on a secondary page
+only, unverified); this measures what the simulated plant gives each DFC.
 """
 
 from __future__ import annotations
