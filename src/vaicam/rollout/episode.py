@@ -23,6 +23,11 @@ for: the accepted reading, or a higher one confirmed by two periods).
 After the episode the output invariants are checked on what was actually sent
 and what the plant actually did (``invariant_violations``; 0 is the goal).
 
+On the ``fci`` plant (``plant.hardware``) the torque reaches MuJoCo through the FCI's
+command path (:mod:`vaicam.plant.fci`), in both loops; when the robot stops itself
+(too many lost cycles in a row) the episode ends at once with status
+``communication_constraints_violation`` (no retreat: the robot has stopped).
+
 Faults (``faults=``, see :mod:`vaicam.rollout.faults`) corrupt only the
 controller's view of the plant (``pos``/``tw``/``f_meas`` below); the logged
 positions and ``f_z_true_n`` are the truth, ``f_z_n`` is the reading the
