@@ -64,7 +64,8 @@ def test_summary_ratios_and_table_with_the_one_rule_for_early_ended_episodes():
     assert ext["ratio_vaicam_plus_over_vaicam"] is None
     assert ext["invariant_violations"] == {"vaicam": 0, "perfect": 1}
     md = extensions_table_markdown(ext)
-    assert "| 0.1 | 5 ± 2.94 (2 ended early) | 1.5 ± 0.5 | vaicam 3, perfect 2 | 3.33 | – |" in md
+    assert "| 0.1 | 5 ± 2.94 (2 ended early) | 1.5 ± 0.5 | vaicam 3, perfect 2 | 3.33 |" in md
+    assert "VAICAM+ / VAICAM" not in md            # no VAICAM+: no column of dashes
     assert "perfect 1" in md and "ended early (safety stop) is in the mean" in md
     assert ext["fallback_fraction"]["vaicam"]["default"] == 0.25
     json.dumps(ext, allow_nan=False)

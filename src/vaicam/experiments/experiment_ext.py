@@ -295,20 +295,23 @@ def extensions_table_markdown(ext: dict[str, Any]) -> str:
     fci = ext.get("plant_hardware") == "fci"
     lines = [plant_line(ext.get("plant_hardware"))
              + (" Each cell: RMSE against the true contact force / against the reading the "
-                "controller used (mean ± std)." if fci else ""), ""]
+                "controller used (mean ± std of the latter)." if fci else ""), ""]
+    ratios = [(key, head) for key, head in (("ratio_vaicam_over_perfect", "VAICAM / perfect"),
+                                            ("ratio_vaicam_plus_over_vaicam",
+                                             "VAICAM+ / VAICAM"))
+              if ext.get(key) is not None]
     for s in ext["surfaces"]:
         lines += [f"### Surface `{s}` ({ext['surface_notes'].get(s, '')})", "",
-                  "| v [m/s] | " + " | ".join(ctrls)
-                  + " | n per cell | VAICAM / perfect | VAICAM+ / VAICAM |",
-                  "|---|" + "---|" * (len(ctrls) + 3)]
+                  "| v [m/s] | " + " | ".join(ctrls) + " | n per cell | "
+                  + "".join(f"{head} | " for _, head in ratios),
+                  "|---|" + "---|" * (len(ctrls) + 1 + len(ratios))]
         for i, v in enumerate(ext["speeds_mps"]):
             cells = [_cell(ext["rmse_n"][c][s], i, fci) for c in ctrls]
             ns = n_note({c: {"n": ext["rmse_n"][c][s].get("n", [None] * (i + 1))[i]}
                          for c in ctrls})
-            rb = (ext.get("ratio_vaicam_over_perfect") or {}).get(s, [None] * (i + 1))[i]
-            rp = (ext.get("ratio_vaicam_plus_over_vaicam") or {}).get(s, [None] * (i + 1))[i]
+            rs = [_fmt(ext[key].get(s, [None] * (i + 1))[i]) for key, _ in ratios]
             lines.append(f"| {v:g} | " + " | ".join(cells) + f" | {ns} | "
-                         f"{_fmt(rb)} | {_fmt(rp)} |")
+                         + "".join(f"{r} | " for r in rs))
         lines += [] if fci else _true_force_lines(ext, s, ctrls)
         fb = [f"{c} {100 * ext['fallback_fraction'][c][s]:.0f} %" for c in ctrls
               if layout_of(c) is not None or c == "perfect" or is_plugin_name(c)]

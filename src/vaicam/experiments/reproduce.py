@@ -195,7 +195,7 @@ def _reproduce(profile: str, out: Path, seed: int, workers: int | None,
 
 #: The reduced Experiment III of a run on the ``fci`` plant: VAICAM-M on both DFCs and
 #: the perfect model beside the tuned DFC, on the default table.
-FCI_EXT_CONTROLLERS = ("dfc_tuned", "vaicam_m", "vaicam_m_tuned", "perfect")
+FCI_EXT_CONTROLLERS = ("dfc", "dfc_tuned", "vaicam_m", "vaicam_m_tuned", "perfect")
 
 
 def fci_ext_sizes(profile: str):
@@ -215,7 +215,8 @@ def _extensions_stage(timer: _Timer, out: Path, profile: str, seed: int, cfg: Va
     from vaicam.experiments.experiment_ext import run_experiment_extensions
 
     ext_json = out / "extensions" / "extensions.json"
-    key = {**_inputs_key(models, out / "data" / "test", cfg, variant), "reduced": reduced}
+    key = {**_inputs_key(models, out / "data" / "test", cfg, variant), "reduced": reduced,
+           **({"controllers": list(FCI_EXT_CONTROLLERS)} if reduced else {})}
     kw = ({"controllers": FCI_EXT_CONTROLLERS, "surfaces": ["default"],
            "sizes": fci_ext_sizes(profile), "quality": False} if reduced else {})
     timer.run("experiment_extensions" + ("_fci" if reduced else ""),
@@ -331,12 +332,11 @@ def _models_section(models: dict[str, Path]) -> str:
 
 def _extensions_section(ext: dict[str, Any]) -> str:
     from vaicam.experiments.experiment_ext import extensions_table_markdown
-    from vaicam.experiments.report import plant_line
 
     if ext.get("reduced") and ext.get("plant_hardware") == "fci":
         return ("## Experiment III, reduced: VAICAM-M and the perfect model on the fci plant"
-                "\n\n" + plant_line("fci") + " Force-tracking RMSE [N] over the line "
-                "segment, mean ± std per speed; VAICAM-M = VAICAM on the Markov model "
+                "\n\nForce-tracking RMSE [N] over the line segment on the first "
+                f"{ext.get('reduced', {}).get('per_speed', '?')} test lines per speed; VAICAM-M = VAICAM on the Markov model "
                 "(`dma_hist`: the command increment and a one-step history as inputs, "
                 "`mixed` data), on the paper's DFC and on the tuned DFC; `perfect` = the "
                 "same optimizer with the simulator as its noise-free one-step model. See "
