@@ -235,8 +235,11 @@ def _force_freqs_stage(timer: _Timer, out: Path, profile: str, seed: int,
     from vaicam.experiments.experiment_control import run_force_freqs
     from vaicam.experiments.models import ensure_models
 
-    models = ensure_models(out / "fast", ("sma", "dma"), profile, cfg, seed=seed,
-                           variant="fast", **run_kw)
+    root = out / "fast"
+    done = all(model_is_complete(root / "models" / p, root / "data" / p) for p in ("sma", "dma"))
+    timer.run("fast/collect_and_train", done, lambda: ensure_models(
+        root, ("sma", "dma"), profile, cfg, seed=seed, variant="fast", **run_kw))
+    models = {p: root / "models" / p for p in ("sma", "dma")}
     path = out / "force_freqs" / "force_freqs.json"
     key = {**_inputs_key(models, test_dir, cfg, "fast"), "freqs_hz": [float(f) for f in freqs]}
     timer.run("experiment_force_freqs", _stage_done(out / "force_freqs", path, key),
