@@ -50,11 +50,16 @@ def test_quick_profile_writes_everything(quick_run):
                  "control/table_control.md", "control/fig_control_rmse_vs_speed.png",
                  "control/fig_force_tracking_0.20.png", "control/control.json",
                  "models/sma/model.safetensors", "models/dma/model.json",
-                 "data/test/manifest.json", "ma/provenance.json", "control/provenance.json"):
+                 "data/test/manifest.json", "ma/provenance.json", "control/provenance.json",
+                 "plant/plant.json"):
         assert (out / name).is_file(), name
     res = json.loads((out / "results.json").read_text())
-    assert set(res) == {"profile", "data_variant", "ma", "control", "variants", "timing_s",
-                        "provenance"}
+    assert set(res) == {"profile", "data_variant", "plant_hardware", "ma", "control",
+                        "variants", "timing_s", "provenance"}
+    assert res["plant_hardware"] == res["control"]["plant_hardware"] == "ideal"
+    plant = json.loads((out / "plant" / "plant.json").read_text())
+    assert set(plant["stability"]) == {"ideal"} and set(plant["bandwidth"]["ideal"]) == {
+        "dfc", "dfc_tuned"}
     prov = res["provenance"]
     assert set(prov) >= {"vaicam", "git", "python", "libraries", "cpu", "platform",
                          "started_utc", "ended_utc", "wall_time_s", "command"}
@@ -65,6 +70,7 @@ def test_quick_profile_writes_everything(quick_run):
     assert set(res["control"]["rmse_n"]) == {"dfc", "dfc_tuned", "oracle", "vaicam"}
     assert len(res["control"]["eta_dfc_tuned"]) == len(res["control"]["speeds_mps"])
     report = (out / "report.md").read_text()
+    assert "## The plant's limits" in report and "Plant: `ideal`" in report
     assert "## Headline" in report and "## How this run differs from the paper" in report
     assert "Smoke-test grade" in report.split("## Headline")[0] and "## Provenance" in report
     assert "table:" not in report
