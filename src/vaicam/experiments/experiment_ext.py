@@ -182,6 +182,7 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, *,
     ext = summarize(index, results, controllers, surfaces, (sizes or EXT_SIZES[profile]).speeds,
                     supervisor_on=cfg.safety.supervisor.enabled)
     ext["profile"] = profile
+    ext["plant_hardware"] = cfg.plant.hardware
     if sizes is not None:
         ext["reduced"] = {"speeds_mps": list(sizes.speeds), "per_speed": sizes.per_speed}
     ext["models"] = {k: str(v) for k, v in mdirs.items()}
@@ -299,11 +300,13 @@ def _fmt(x) -> str:
     return "–" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.3g}"
 
 
-def _cell(r: dict[str, list], i: int) -> str:
+def _cell(r: dict[str, list], i: int, true_first: bool = False) -> str:
     early = r.get("ended_early", [0] * (i + 1))[i]
     one = r.get("n", [None] * (i + 1))[i] == 1          # one episode: no spread to show
     txt = ("–" if r["mean"][i] is None else f"{_fmt(r['mean'][i])} (n=1)" if one
            else f"{_fmt(r['mean'][i])} ± {_fmt(r['std'][i])}")
+    if true_first:                      # fci: the true force leads, the measured beside
+        txt = f"{_fmt(r.get('mean_true', [None] * (i + 1))[i])} / {txt}"
     return txt + (f" ({early} ended early)" if early else "")
 
 
@@ -324,12 +327,16 @@ def extensions_table_markdown(ext: dict[str, Any], caveat: bool = True) -> str:
     the controllers that ran; ``caveat``: the smoke-test warning of a profile other than
     ``paper`` (a report has its own at the top)."""
     from vaicam.experiments.cells import EARLY_RULE, n_note
+    from vaicam.experiments.report import plant_line
 
     ctrls = ext["controllers"]
     lab = _labels(ext)
+    fci = ext.get("plant_hardware") == "fci"
     ratios = [(key, f"{lab[a]} / {lab[b]}") for key, a, b in RATIO_COLUMNS
               if a in ctrls and b in ctrls and ext.get(key)]
-    lines = []
+    lines = [plant_line(ext.get("plant_hardware"))
+             + (" Each cell: RMSE against the true contact force / against the reading the "
+                "controller used (mean ± std of the latter)." if fci else ""), ""]
     if caveat and ext.get("profile") not in (None, "paper"):
         from vaicam.experiments.report_text import profile_caveat
 
@@ -342,13 +349,13 @@ def extensions_table_markdown(ext: dict[str, Any], caveat: bool = True) -> str:
                   + " | n per cell |" + "".join(f" {h} |" for _, h in ratios),
                   "|---|" + "---|" * (len(ctrls) + 1 + len(ratios))]
         for i, v in enumerate(ext["speeds_mps"]):
-            cells = [_cell(ext["rmse_n"][c][s], i) for c in ctrls]
+            cells = [_cell(ext["rmse_n"][c][s], i, fci) for c in ctrls]
             ns = n_note({lab[c]: {"n": ext["rmse_n"][c][s].get("n", [None] * (i + 1))[i]}
                          for c in ctrls})
-            rs = [_fmt(ext[key][s][i]) for key, _ in ratios]
+            rs = [_fmt(ext[key].get(s, [None] * (i + 1))[i]) for key, _ in ratios]
             lines.append(f"| {v:g} | " + " | ".join(cells) + f" | {ns} |"
                          + "".join(f" {r} |" for r in rs))
-        lines += _true_force_lines(ext, s, ctrls, lab)
+        lines += [] if fci else _true_force_lines(ext, s, ctrls, lab)
         fb = [f"{lab[c]} {100 * ext['fallback_fraction'][c][s]:.0f} %" for c in ctrls
               if layout_of(c) is not None or c == "perfect" or is_plugin_name(c)]
         if fb:
