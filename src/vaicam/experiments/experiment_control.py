@@ -381,9 +381,6 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     with its force sine at this frequency instead of its own (mean, amplitude and phase
     kept; the ``--force-freqs`` variant, :func:`run_force_freqs`).
     """
-    from vaicam.experiments.models import variant_label
-    from vaicam.experiments.report import NO_MODEL, supervision_part, write_control_outputs
-    from vaicam.experiments.supervision import acceptance
     from vaicam.provenance import Stopwatch
 
     watch = Stopwatch()
@@ -394,13 +391,7 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     ds = load_dataset(test_dir, verify=True)
     base = cfg or from_dict(ds.manifest["config"], default_config())
     cfg_d = to_dict(base)
-    plans = [EpisodePlan.from_dict(e["params"]) for e in ds.episodes("test")]
-    if force_freq_hz is not None:
-        plans = [EpisodePlan(p.name, p.split, p.motion, p.seed,
-                             {**p.params, "force_freq_hz": float(force_freq_hz)})
-                 for p in plans]
-    trace_plan = next((p.name for p in plans
-                       if abs(p.params["speed_mps"] - TRACE_SPEED_MPS) < 1e-9), None)
+    plans, trace_plan = _test_plans(ds, force_freq_hz)
     # The test set *is* the DFC executing every test trajectory: when the config
     # is the one the dataset was collected with, reuse those runs instead of
     # simulating them again (same references, seeds and code path).
@@ -414,6 +405,34 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     if reuse_dfc:
         index = [("dfc", p) for p in plans] + index
         results = _dfc_from_dataset(ds, trace_plan) + results
+    control = _control_outputs(out, index, results, controllers, models, ds, base,
+                               eta_reference, force_freq_hz)
+    atomic_write_json(out / "control.json", control)
+    watch.write(out)               # out/provenance.json: code, libraries, machine, time
+    return control
+
+
+def _test_plans(ds, force_freq_hz: float | None) -> tuple[list[EpisodePlan], str | None]:
+    """The test set's plans (with their force sine at ``force_freq_hz`` if given) and the
+    name of the one whose trace is drawn (the first at :data:`TRACE_SPEED_MPS`)."""
+    plans = [EpisodePlan.from_dict(e["params"]) for e in ds.episodes("test")]
+    if force_freq_hz is not None:
+        plans = [EpisodePlan(p.name, p.split, p.motion, p.seed,
+                             {**p.params, "force_freq_hz": float(force_freq_hz)})
+                 for p in plans]
+    trace_plan = next((p.name for p in plans
+                       if abs(p.params["speed_mps"] - TRACE_SPEED_MPS) < 1e-9), None)
+    return plans, trace_plan
+
+
+def _control_outputs(out: Path, index, results, controllers, models, ds, base,
+                     eta_reference: str | None, force_freq_hz: float | None) -> dict[str, Any]:
+    """The cells, the tables and figures of Experiment II and the ``control.json`` dict
+    (without writing it): RMSE, counts, safety nets, the supervision and its acceptance."""
+    from vaicam.experiments.models import variant_label
+    from vaicam.experiments.report import NO_MODEL, supervision_part, write_control_outputs
+    from vaicam.experiments.supervision import acceptance
+
     speeds, cells, fallback, nonfinite, trace = _summarize(index, results, controllers)
     nets_extra = _safety_summary(index, results, controllers, speeds)
     counts = {c: {k: [cell[k] for cell in cells[c]]
@@ -443,8 +462,6 @@ def run_experiment_control(sma_dir: str | Path | None, dma_dir: str | Path | Non
     atomic_write_text(out / "table_supervision.md", supervision_part(control))
     if force_freq_hz is not None:
         control["force_freq_hz"] = float(force_freq_hz)
-    atomic_write_json(out / "control.json", control)
-    watch.write(out)               # out/provenance.json: code, libraries, machine, time
     return control
 
 

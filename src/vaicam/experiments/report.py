@@ -813,6 +813,14 @@ def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
     if counts is not None:
         control["counts"] = {c: {k: list(v) for k, v in counts[c].items()} for c in ctrls
                              if c in counts}
+    _write_control_files(out, control, ctrls, trace)
+    return control
+
+
+def _write_control_files(out: Path, control: dict[str, Any], ctrls: Sequence[str],
+                         trace: Mapping[str, Any] | None) -> None:
+    """``table_control.csv/.md``, the RMSE and trace figures (their overlaps noted in
+    ``control``) and ``control.json``."""
     _write_control_csv(out / "table_control.csv", control, ctrls)
     atomic_write_text(out / "table_control.md",
                       control_caption(control) + control_table_markdown(control))
@@ -823,7 +831,6 @@ def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
             out / f"fig_force_tracking_{TRACE_SPEED_MPS:.2f}.png", trace,
             labels=control["labels"])
     atomic_write_json(out / "control.json", control)
-    return control
 
 
 def _write_control_csv(path: Path, control: Mapping[str, Any], ctrls: Sequence[str]) -> None:
@@ -1169,6 +1176,23 @@ def _short_commit(prov: Mapping[str, Any]) -> str:
     return f"`{commit[:12]}`" + (" (dirty)" if git.get("dirty") is True else "")
 
 
+def _variant_parts(out: Path, variant: str, ma: Mapping[str, Any],
+                   control: Mapping[str, Any],
+                   variants: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The other training-data variants beside the main one: the comparison, then each
+    variant's Experiment I and II parts with their figures."""
+    from vaicam.experiments.report_text import variants_section
+
+    parts = [variants_section(variant, ma, control, variants)]
+    for name, r in variants.items():
+        parts.append(f"### Variant `{name}`: Experiment I\n\n" + _ma_part(out, r["ma"], False)
+                     + f"![{name} MA]({name}/ma/fig_ma_rmse_vs_speed.png)\n")
+        parts.append(f"### Variant `{name}`: Experiment II\n\n"
+                     + _control_part(out, r["control"], False)
+                     + f"![{name} control]({name}/control/fig_control_rmse_vs_speed.png)\n")
+    return parts
+
+
 def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None,
                  control: Mapping[str, Any] | None, timing_s: Mapping[str, float],
                  config: Mapping[str, Any], extra_sections: Sequence[str] | None = None,
@@ -1198,7 +1222,6 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
         differences_section,
         headline_section,
         profile_caveat,
-        variants_section,
     )
     from vaicam.provenance import collect as collect_provenance
     from vaicam.provenance import markdown as provenance_markdown
@@ -1228,14 +1251,7 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
     parts.append(_control_part(out, control))
     parts.append(safety_nets_markdown(config, control))
     if variants and ma is not None and control is not None:
-        parts.append(variants_section(variant, ma, control, variants))
-        for name, r in variants.items():
-            parts.append(f"### Variant `{name}`: Experiment I\n\n" + _ma_part(out, r["ma"],
-                                                                             False)
-                         + f"![{name} MA]({name}/ma/fig_ma_rmse_vs_speed.png)\n")
-            parts.append(f"### Variant `{name}`: Experiment II\n\n"
-                         + _control_part(out, r["control"], False)
-                         + f"![{name} control]({name}/control/fig_control_rmse_vs_speed.png)\n")
+        parts += _variant_parts(out, variant, ma, control, variants)
     parts.append("## Wall time per stage\n\n" + _timing_table(timing_s))
     parts.append(provenance_markdown(prov))
     parts += [section.rstrip("\n") + "\n" for section in (extra_sections or [])]
