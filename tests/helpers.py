@@ -65,16 +65,24 @@ def train_tiny_dma(root, epochs=2, max_train_transitions=3000):
     return root / "model"
 
 
-def replay_residuals(columns, optimizer, layout):
+def replay_residuals(columns, optimizer, layout, handover_s=None):
     """Replay an episode's logged controller inputs through a fresh ``optimizer``.
 
     Over the contact steps (phases SETTLE and LINE) up to the first fallback or held
     reading, the optimizer is stepped with the logged state (the layout's columns),
     DFC output and force reference. Returns ``(logged, replayed)`` residuals: equal
     when the episode's controller assembled the model state, called the optimizer
-    and applied its choice as documented.
+    and applied its choice as documented. The supervisor hands the residual in over
+    ``handover_s`` (default: the default config's) from the contact on, as ``w r*``
+    with ``w`` rising from 0 to 1: those rows are checked to be ``|w r*| <= |r*|`` with
+    the same sign and are left out of what is returned.
     """
+    from vaicam.config import default_config
     from vaicam.control.phases import LINE, SETTLE
+
+    if handover_s is None:
+        handover_s = default_config().safety.supervisor.handover_s
+    ramp = int(round(handover_s / default_config().plant.timestep_s))
 
     c = columns
     rows = np.flatnonzero((c["phase"] == SETTLE) | (c["phase"] == LINE))
@@ -87,4 +95,7 @@ def replay_residuals(columns, optimizer, layout):
         for j, name in enumerate(layout.state_columns):
             state[j] = c[name][k]
         replayed[i] = optimizer.step(state, c["x_f_m"][k], c["f_ref_n"][k])
-    return c["residual_m"][rows], replayed
+    logged = c["residual_m"][rows]
+    w_r, r = logged[:ramp], replayed[:ramp]
+    assert np.all(np.abs(w_r) <= np.abs(r) + 1e-15) and np.all(w_r * r >= 0.0)
+    return logged[ramp:], replayed[ramp:]

@@ -31,8 +31,12 @@ class _Recording(ResidualOptimizer):
 
 
 def _short_line(**episode):
+    # handover_s = 0: the applied residual is the chosen candidate's from the contact on
+    # (the supervisor's hand-over ramp applies w r*, which the predictions are not for;
+    # the ramp has its own tests)
     return from_dict({"episode": {"controller": "perfect", "speed_mps": 0.3, "length_m": 0.3,
-                                  **episode}, "dfc": {"settle_s": 0.2}})
+                                  **episode}, "dfc": {"settle_s": 0.2},
+                      "safety": {"supervisor": {"handover_s": 0.0}}})
 
 
 # exact: the look-ahead is the loop's own computation; only ``(f + n) - n != f`` rounds

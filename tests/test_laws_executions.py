@@ -107,13 +107,16 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
 
 
 def test_recorded_digests_hold_on_this_cpu(compiled):
-    """The digests of tests/data/digests.json were recorded on another machine; equal
-    digests here mean the same bits on this CPU (Intel or AMD, AVX2 or AVX-512)."""
+    """The digests of tests/data/digests.json were recorded on an AMD EPYC (Zen 2, AVX2);
+    equal digests here mean the same bits on this CPU (Intel or AMD, AVX2 or AVX-512)."""
+    from vaicam.provenance import cpu_model
+
     recorded = json.loads(RECORDED.read_text())
     assert set(D.cases("core")) <= set(recorded)
     differ = [k for k in recorded if compiled.get(k) != recorded[k]]
-    assert not differ, (f"digests differ from {RECORDED.name}: {differ} (a changed law must "
-                        "regenerate the file: vaicam digests --out tests/data/digests.json)")
+    assert not differ, (f"digests differ from {RECORDED.name} on {cpu_model()}: {differ} (a "
+                        "changed law must regenerate the file: vaicam digests --out "
+                        "tests/data/digests.json)")
 
 
 def test_every_module_with_a_law_stamps_the_compiled_cache():
