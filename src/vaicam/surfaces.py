@@ -51,6 +51,41 @@ Presets (``SURFACES``; select with ``plant.surface``)
 ``dma_surf`` data protocol trains on; ``soft``, ``slippery`` and ``rough`` are
 held out.
 
+The surface suite (issue 23; ``--surfaces suite`` of Experiment III)
+--------------------------------------------------------------------
+Beside the presets, three *families* that a polishing or inspection task meets,
+each member drawn from a seed (:func:`draw_surface`; ``<family>_<seed>`` in the
+catalogue, seeds :data:`SUITE_SEEDS`):
+
+============  ==================================================================
+``ramp``      a stiffness ramp along the path from a soft end to a stiff one: an
+              explicit spring whose stiffness goes log-linearly from ``k_a`` to
+              ``k_b``, one of them soft (log-uniform in [3e3, 3e4] N/m: a little
+              softer than the pad up to three times ``soft``), the other stiff
+              (log-uniform in [3e5, 5.2e6] N/m, up to wood), soft-to-stiff or
+              stiff-to-soft with equal chance, between
+              ``y_a`` (uniform in [-0.5, -0.1] m) and ``y_a + L`` (L uniform in
+              [0.3, 0.8] m, at most 0.6 m), constant beyond; damping
+              ``b = RAMP_DAMPING_RATIO sqrt(k)`` (1.2 sqrt(kg), between the
+              catalogue's wood 0.88 and pad 1.41).
+``patch``     a friction patchwork on the default table's own contact: the line
+              cut into 3-6 bands (cuts uniform in [-0.6, 0.6] m) of mu uniform in
+              [0.1, 0.6] each, blended over 0.05 m.
+``wavy``      a slightly inclined, wavy table top on the default contact: its
+              height along the path is ``slope y + amp sin(2 pi y / wavelength +
+              phase)`` with slope uniform in [-5e-3, 5e-3] (+-3 mm over the
+              1.2 m line), amp uniform in [0.1, 0.5] mm, wavelength uniform in
+              [0.1, 0.4] m, phase uniform in [0, 2 pi): the surface is not where
+              the reference (a flat table) assumes. The normal stays vertical
+              (slopes of at most 3.2 %).
+============  ==================================================================
+
+The ranges were fixed before any run. Which members are training surfaces and
+which are unseen is decided by the seed alone (:data:`SUITE_TRAIN_SEEDS`,
+:data:`SUITE_UNSEEN_SEEDS`): ``SUITE_TRAINING`` = ``default`` + the families'
+training seeds (the ``dma_suite`` data protocol and every tuning run use only
+these), ``SUITE_UNSEEN`` = ``soft``, ``pad_mu`` + the families' unseen seeds.
+
 How the plant realises a surface (MuJoCo solref per step, the friction lookup) is
 described in :mod:`vaicam.plant.surface_profile`; this module is the catalogue only (no
 simulator, no numpy arrays).
@@ -130,8 +165,58 @@ class MuRamp:
 
 
 @dataclass(frozen=True)
+class StiffnessRamp:
+    """Stiffness log-linear from ``k_start_npm`` at ``y_start_m`` to ``k_end_npm`` at
+    ``y_end_m``, constant beyond; damping ``damping_ratio * sqrt(k)`` [N s/m]."""
+
+    y_start_m: float
+    y_end_m: float
+    k_start_npm: float
+    k_end_npm: float
+    damping_ratio: float
+
+    def __post_init__(self) -> None:
+        if not self.y_start_m < self.y_end_m:
+            raise ConfigError("surface stiffness ramp: y_start_m must be below y_end_m")
+        for k in (self.k_start_npm, self.k_end_npm):
+            if not _K_MIN_NPM <= k <= _K_MAX_NPM:
+                raise ConfigError(f"surface stiffness ramp: stiffness must be in "
+                                  f"[{_K_MIN_NPM:g}, {_K_MAX_NPM:g}] N/m, got {k!r}")
+        if not (math.isfinite(self.damping_ratio) and self.damping_ratio >= 0.0):
+            raise ConfigError("surface stiffness ramp: damping_ratio must be >= 0")
+
+    def material_at(self, y_m: float) -> Material:
+        t = min(1.0, max(0.0, (y_m - self.y_start_m) / (self.y_end_m - self.y_start_m)))
+        k = math.exp(math.log(self.k_start_npm)
+                     + t * (math.log(self.k_end_npm) - math.log(self.k_start_npm)))
+        return Material(k, self.damping_ratio * math.sqrt(k), None)
+
+
+@dataclass(frozen=True)
+class HeightProfile:
+    """Where the table top is along the path, relative to its nominal height [m]:
+    ``slope y + amp_m sin(2 pi y / wavelength_m + phase_rad)`` (the normal stays vertical)."""
+
+    slope: float = 0.0
+    amp_m: float = 0.0
+    wavelength_m: float = 0.2
+    phase_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (abs(self.slope) <= 0.05 and 0.0 <= self.amp_m <= 0.005
+                and 0.01 <= self.wavelength_m <= 10.0 and math.isfinite(self.phase_rad)):
+            raise ConfigError("surface height: |slope| <= 0.05, amp_m in [0, 5 mm], "
+                              "wavelength_m in [0.01, 10] m")
+
+    def height_at(self, y_m: float) -> float:
+        return self.slope * y_m + self.amp_m * math.sin(
+            2.0 * math.pi * y_m / self.wavelength_m + self.phase_rad)
+
+
+@dataclass(frozen=True)
 class Surface:
-    """A named table top: ``base`` everywhere, each patch over its band (later ones win)."""
+    """A named table top: ``base`` everywhere (or the stiffness ramp), each patch over its
+    band (later ones win); ``height``: the top is not flat (None: flat)."""
 
     name: str
     base: Material = field(default_factory=Material)
@@ -139,6 +224,8 @@ class Surface:
     mu_ramp: MuRamp | None = None
     edge_m: float = 0.15
     description: str = ""
+    stiffness_ramp: StiffnessRamp | None = None
+    height: HeightProfile | None = None
 
     def __post_init__(self) -> None:
         mats = (self.base, *(p.material for p in self.patches))
@@ -146,6 +233,9 @@ class Surface:
         if any(native) and not all(native):
             raise ConfigError(f"surface {self.name!r}: the table's own contact "
                               "(stiffness_npm None) cannot be mixed with explicit stiffnesses")
+        if self.stiffness_ramp is not None and self.base.stiffness_npm is None:
+            raise ConfigError(f"surface {self.name!r}: a stiffness ramp needs an explicit "
+                              "base stiffness")
         if self.mu_ramp is not None and any(m.mu is not None for m in mats):
             raise ConfigError(f"surface {self.name!r}: with a mu ramp, every material's mu "
                               "must be None")
@@ -159,7 +249,7 @@ class Surface:
 
     def material_at(self, y_m: float) -> Material:
         """The material of the band containing ``y_m`` (no edge blending)."""
-        mat = self.base
+        mat = self.base if self.stiffness_ramp is None else self.stiffness_ramp.material_at(y_m)
         for p in self.patches:
             if p.y_min_m <= y_m < p.y_max_m:
                 mat = p.material
@@ -200,6 +290,64 @@ SURFACE_NAMES: tuple[str, ...] = tuple(SURFACES)
 #: Surfaces of the ``dma_surf`` training protocol; the others are unseen.
 TRAINING_SURFACES: tuple[str, ...] = ("default", "pad", "mu_ramp")
 UNSEEN_SURFACES: tuple[str, ...] = ("soft", "slippery", "rough")
+
+
+# ------------------------------------------------------------------ the suite
+#: The families of the suite, with the salt of their seed stream.
+FAMILIES = {"ramp": 231, "patch": 232, "wavy": 233}
+RAMP_DAMPING_RATIO = 1.2
+#: Seeds whose members are training surfaces, and seeds whose members are unseen.
+SUITE_TRAIN_SEEDS = (0, 1)
+SUITE_UNSEEN_SEEDS = (2, 3)
+SUITE_SEEDS = SUITE_TRAIN_SEEDS + SUITE_UNSEEN_SEEDS
+
+
+def draw_surface(family: str, seed: int) -> Surface:
+    """The member ``<family>_<seed>`` of a family (module docstring), drawn from its seed."""
+    import numpy as np
+
+    if family not in FAMILIES:
+        raise ConfigError(f"unknown surface family {family!r}; valid: {', '.join(FAMILIES)}")
+    rng = np.random.default_rng([int(seed), FAMILIES[family]])
+    name = f"{family}_{seed}"
+    if family == "ramp":
+        k_soft = float(math.exp(rng.uniform(math.log(3e3), math.log(3e4))))
+        k_stiff = float(math.exp(rng.uniform(math.log(3e5), math.log(5.2e6))))
+        ka, kb = (k_soft, k_stiff) if rng.uniform() < 0.5 else (k_stiff, k_soft)
+        ya = float(rng.uniform(-0.5, -0.1))
+        yb = min(0.6, ya + float(rng.uniform(0.3, 0.8)))
+        ramp = StiffnessRamp(ya, yb, ka, kb, RAMP_DAMPING_RATIO)
+        return Surface(name, ramp.material_at(ya), stiffness_ramp=ramp,
+                       description=f"stiffness {ka:.3g} -> {kb:.3g} N/m over y in "
+                                   f"[{ya:.2f}, {yb:.2f}] m")
+    if family == "patch":
+        n = int(rng.integers(3, 7))
+        cuts = np.sort(rng.uniform(-0.6, 0.6, n - 1))
+        mus = rng.uniform(0.1, 0.6, n)
+        edges = [-1.0, *(float(c) for c in cuts), 1.0]
+        patches = tuple(Patch(edges[i], edges[i + 1], Material(None, 0.0, float(mus[i])))
+                        for i in range(1, n))
+        return Surface(name, Material(None, 0.0, float(mus[0])), patches, edge_m=0.05,
+                       description="mu " + " / ".join(f"{m:.2f}" for m in mus)
+                                   + f" in {n} bands")
+    h = HeightProfile(float(rng.uniform(-5e-3, 5e-3)), float(rng.uniform(1e-4, 5e-4)),
+                      float(rng.uniform(0.1, 0.4)), float(rng.uniform(0.0, 2.0 * math.pi)))
+    return Surface(name, height=h,
+                   description=f"slope {h.slope * 1e3:+.1f} mm/m, waves {h.amp_m * 1e3:.2f} mm "
+                               f"x {h.wavelength_m:.2f} m")
+
+
+for _fam in FAMILIES:
+    for _seed in SUITE_SEEDS:
+        _s = draw_surface(_fam, _seed)
+        SURFACES[_s.name] = _s
+SURFACE_NAMES = tuple(SURFACES)
+#: The suite's training surfaces (data and tuning) and its unseen ones (tests only).
+SUITE_TRAINING: tuple[str, ...] = ("default", *(f"{f}_{k}" for f in FAMILIES
+                                                for k in SUITE_TRAIN_SEEDS))
+SUITE_UNSEEN: tuple[str, ...] = ("soft", "pad_mu", *(f"{f}_{k}" for f in FAMILIES
+                                                     for k in SUITE_UNSEEN_SEEDS))
+SUITE: tuple[str, ...] = SUITE_TRAINING + SUITE_UNSEEN
 
 
 def get_surface(name: str) -> Surface:

@@ -162,6 +162,11 @@ class Plant:
             raise ConfigError(f"plant.surface {cfg.surface!r} needs plant.contact_model "
                               "'regularized_coulomb' (the native model supports only 'default')")
         prof = self.surface_profile = compile_surface(self.surface, cfg.friction_mu)
+        if prof.height_varies:
+            # The table's height under the tip comes with the plant's table height of
+            # issue 21 (plant.table_waviness_*), which this branch builds on after merging.
+            raise ConfigError(f"plant.surface {cfg.surface!r}: a table top that is not flat "
+                              "is not realised by this plant yet")
         # Friction: the default keeps cfg.friction_mu itself (bit-identical path).
         self._mu = cfg.friction_mu if self.surface.name == "default" else prof.mu_constant
         self._mu_varies = prof.mu_varies

@@ -38,6 +38,10 @@ launched, force-limit stop (58 N); 0.10 m -> 26 N peak, 3 steps without
 contact; 0.15 m -> 17 N peak, no loss (0.1 m/s: 13.4 N peak). A log-k blend
 was worse (61 N at 0.05 m, 55 N at 0.10 m).
 
+*Height* (the ``wavy`` family of :mod:`vaicam.surfaces`). The table top's height
+along the path, sampled on the same grid (:attr:`SurfaceProfile.height_m`); the plant
+sets the table's height under the tip before every ``mj_step1``, like the stiffness.
+
 *Friction.* ``mu(y)`` of the contact point is a table lookup in
 ``vaicam.plant.sensor.friction`` (1 mm grid, linear interpolation, no allocation); a
 mu ramp is sampled exactly (not blended).
@@ -108,6 +112,8 @@ class SurfaceProfile:
     stiffness_varies: bool
     mu_varies: bool
     mu_constant: float
+    #: the table top's height relative to its nominal one [m] (empty: flat)
+    height_m: tuple[float, ...] = ()
 
     @staticmethod
     def build(surface: Surface, default_mu: float) -> SurfaceProfile:
@@ -124,17 +130,37 @@ class SurfaceProfile:
             damp: tuple[float, ...] = ()
             k_varies = False
         else:
-            c = _blend(np.array([1.0 / m.stiffness_npm for m in mats]), surface.edge_m)
+            # A stiffness ramp (without patches) is sampled exactly: it is its own smooth
+            # transition. Patch edges are blended:
+            width = 0.0 if surface.stiffness_ramp is not None and not surface.patches \
+                else surface.edge_m
+            c = _blend(np.array([1.0 / m.stiffness_npm for m in mats]), width)
             # Damping is blended as b / sqrt(k) (= 2 zeta sqrt(m), a damping ratio), not
             # as b: a linear blend of b would put the stiff side's damping on the soft
             # middle of an edge (over-damped: the tip then lags the rising surface).
             b = _blend(np.array([m.damping_nspm / math.sqrt(m.stiffness_npm) for m in mats]),
-                       surface.edge_m)
+                       width)
             comp, damp = tuple(float(v) for v in c), tuple(float(v) for v in b)
             k_varies = bool(np.ptp(c) > 0 or np.ptp(b) > 0)
         mu_varies = bool(np.ptp(mu) > 0)
+        height: tuple[float, ...] = ()
+        if surface.height is not None:
+            height = tuple(surface.height.height_at(float(y)) for y in ys)
         return SurfaceProfile(surface, comp, damp, tuple(float(v) for v in mu), k_varies,
-                              mu_varies, float(mu[0]))
+                              mu_varies, float(mu[0]), height)
+
+    @property
+    def height_varies(self) -> bool:
+        """True when the table top is not flat (its height is set under the tip)."""
+        return bool(self.height_m)
+
+    def height_at(self, y_m: float) -> float:
+        """The table top's height relative to its nominal one at ``y_m`` [m] (hot path)."""
+        if not self.height_m:
+            return 0.0
+        i, t = self._cell(y_m)
+        h = self.height_m
+        return h[i] + t * (h[i + 1] - h[i])
 
     @staticmethod
     def _cell(y_m: float) -> tuple[int, float]:
