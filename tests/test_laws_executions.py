@@ -46,7 +46,8 @@ UNCOMPILED = sorted({*(f"{n}/nominal" for n in CONTROLLERS),
                      *(f"vaicam/fault:{k}" for k in FAULT_KINDS),
                      "vaicam/encoder", "vaicam/pad_mu", "dfc/critical_damping",
                      "vaicam_plus/lookahead", "perfect/horizon", "dfc/exploration",
-                     "oracle/setpoint_beta", "vaicam/chatter_fallback", "plugin/nominal"})
+                     "oracle/setpoint_beta", "vaicam/chatter_fallback", "plugin/nominal",
+                     "dfc_adaptive/ramp", "dfc_adaptive/adaptive_guard"})
 
 
 def test_the_cases_cover_every_registry_row_and_fault_kind():
@@ -88,6 +89,9 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
               "vaicam/chatter_fallback", *(f"vaicam/fault:{f}" for f in FAULT_KINDS)):
         assert compiled[k]["columns"] != base, k
     assert compiled["dfc/exploration"]["columns"] != compiled["dfc/nominal"]["columns"]
+    assert compiled["dfc_adaptive/nominal"]["columns"] != compiled["dfc_tuned/nominal"]["columns"]
+    assert compiled["vaicam_m_adaptive/nominal"]["columns"] != \
+        compiled["dfc_adaptive/nominal"]["columns"]
     assert compiled["vaicam/fault:nan_model"]["metrics"]["fallback_steps"] > 0
 
 

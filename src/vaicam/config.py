@@ -142,6 +142,87 @@ class DFCTunedConfig:
 
 
 @dataclass(frozen=True)
+class DFCAdaptiveConfig:
+    """The adaptive DFC (``dfc_adaptive``, ``vaicam_m_adaptive``; :mod:`vaicam.control.adaptive`):
+    an online contact-stiffness estimate, the PI scheduled on it, the setpoint feedforward.
+    Its nominal gains are ``dfc_tuned``'s (on the nominal table the schedule gives them);
+    ``bandwidth_ratio`` is tuned on the suite's training surfaces (``vaicam tune-adaptive``,
+    docs/dfc_adaptive.md)."""
+
+    k_nominal_npm: float = _f(5.17e6, lo=1e3, hi=1e8,
+                              doc="[N/m] the stiffness dfc_tuned was tuned on: the default "
+                                  "table's static stiffness (vaicam.surfaces, derived and "
+                                  "measured)")
+    mass_kg: float = _f(5.5, lo=0.1, hi=100.0,
+                        doc="[kg] the tip's effective mass along the normal: 1/(J M^-1 "
+                            "J^T)_zz of the Panda model at the line's middle (4.3-5.5 kg "
+                            "along the line)")
+    stability_fraction: float = _f(0.25, lo=0.0, hi=10.0, lo_open=True,
+                                   doc="the integral gain at most this fraction of the "
+                                       "identified loop's stability limit (tuned: vaicam "
+                                       "tune-adaptive)")
+    delay_periods: float = _f(2.0, lo=0.0, hi=10.0,
+                              doc="[periods] the loop's delay in the stability limit: one "
+                                  "of sensor latency, one for the command to act through "
+                                  "the next physics step")
+    window: int = _f(10, lo=1, hi=31, doc="[periods] of the differences dF, dz, dzdot")
+    forgetting: float = _f(0.998, lo=0.5, hi=1.0, doc="RLS forgetting factor per update")
+    noise_n: float = _f(0.07, lo=0.0, hi=10.0, lo_open=True,
+                        doc="[N] noise of a force difference: the F/T noise (0.05 N, "
+                            "plant.ft_noise_std_n) times sqrt(2)")
+    prior_std_k_npm: float = _f(1e7, lo=0.0, hi=1e9, lo_open=True,
+                                doc="[N/m] prior uncertainty of the stiffness (RLS covariance)")
+    prior_std_b_nspm: float = _f(1e5, lo=0.0, hi=1e8, lo_open=True,
+                                 doc="[N s/m] prior uncertainty of the damping")
+    relative_floor: float = _f(0.05, lo=0.0, hi=1.0,
+                               doc="the RLS covariance never below this relative "
+                                   "uncertainty of each estimate (it stays alert)")
+    relative_cap: float = _f(0.3, lo=0.0, hi=100.0,
+                             doc="the RLS covariance capped at this relative uncertainty of "
+                                 "each estimate (no wind-up without excitation)")
+    step_factor: float = _f(1.1, lo=1.0, hi=1e6, lo_open=True,
+                            doc="an update changes each estimate by at most this factor")
+    gain_doubling_s: float = _f(0.1, lo=0.0, hi=100.0,
+                                doc="[s] the scheduled integral gain falls at once and rises "
+                                    "at most this fast (doubling time; 0 = at once)")
+    guard_n: float = _f(0.0, lo=0.0, hi=100.0,
+                        doc="[N] transition guard: where the RMS error of the model's "
+                            "force-difference prediction exceeds this (14 x noise_n), the "
+                            "integral gain drops to the paper's (0 = off)")
+    guard_tau_s: float = _f(0.01, lo=0.0, hi=10.0, doc="[s] averaging of that error")
+    k_min_npm: float = _f(1e3, lo=1.0, hi=1e8, doc="[N/m] clamp of the stiffness estimate")
+    k_max_npm: float = _f(1e7, lo=1.0, hi=1e9, doc="[N/m] clamp of the stiffness estimate")
+    b_min_nspm: float = _f(10.0, lo=0.0, hi=1e7, doc="[N s/m] clamp of the damping estimate")
+    b_max_nspm: float = _f(1e5, lo=0.0, hi=1e8, doc="[N s/m] clamp of the damping estimate")
+    k_prior_npm: float = _f(5.17e6, lo=1.0, hi=1e9,
+                            doc="[N/m] the stiffness estimate before any excitation: the "
+                                "nominal table")
+    b_prior_nspm: float = _f(5.4e4, lo=0.0, hi=1e8,
+                             doc="[N s/m] the damping estimate before any excitation: the "
+                                 "nominal table's, derived from its solref/solimp like its "
+                                 "stiffness (2 / (dmax tc) d / ((1 - d) A0))")
+    excitation_m: float = _f(1e-8, lo=0.0, hi=0.01,
+                             doc="[m] update only when |dz| over the window is at least this")
+    excitation_n: float = _f(0.35, lo=0.0, hi=50.0,
+                             doc="[N] update only when |dF| over the window is at least this "
+                                 "(5 x noise_n: dynamics, not the loop's own jitter, which "
+                                 "is correlated with the sensor noise and biases the damping)")
+    excitation_big_m: float = _f(2e-5, lo=0.0, hi=0.1,
+                                 doc="[m] ... or when |dz| over the window is at least this "
+                                     "(the tip sinking or rising at 2 mm/s: far above the "
+                                     "loop's jitter, and the evidence of a softening surface)")
+    contact_n: float = _f(0.5, lo=0.0, hi=50.0,
+                          doc="[N] update only when both readings are at least this")
+    feedforward: bool = _f(True, doc="the reference part of the setpoint feedforward")
+    surface_feedforward: bool = _f(True, doc="the surface-height part of the feedforward")
+    surface_tau_s: float = _f(0.05, lo=0.0, hi=10.0,
+                              doc="[s] low-pass of the surface-height estimate")
+    rate_limit_mps: float = _f(0.0, lo=0.0, hi=10.0,
+                               doc="[m/s] the setpoint may move into the surface at most this "
+                                   "fast (transition guard; 0 = off)")
+
+
+@dataclass(frozen=True)
 class SupervisorConfig:
     """Safety supervisor: sensor sanity, sensor tare, model trust, chatter
     (``vaicam.control.supervisor``).
@@ -417,6 +498,7 @@ class VaicamConfig:
     impedance: ImpedanceConfig = field(default_factory=ImpedanceConfig)
     dfc: DFCConfig = field(default_factory=DFCConfig)
     dfc_tuned: DFCTunedConfig = field(default_factory=DFCTunedConfig)
+    dfc_adaptive: DFCAdaptiveConfig = field(default_factory=DFCAdaptiveConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     optimizer_plus: OptimizerPlusConfig = field(default_factory=OptimizerPlusConfig)

@@ -58,6 +58,7 @@ LAW_MODULES = (
     "vaicam.control.impedance",
     "vaicam.control.safety",
     "vaicam.control.dfc",
+    "vaicam.control.adaptive",
     "vaicam.control.chatter",
     "vaicam.control.governor",
     "vaicam.control.supervisor",

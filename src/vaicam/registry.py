@@ -12,7 +12,9 @@ Kinds:
 
 ``dfc``            impedance + PI force loop on the z setpoint, no residual (the row's
                    ``dfc_gains`` names the config section its PI gains come from:
-                   ``dfc`` = the paper's, ``dfc_tuned`` = ``vaicam tune-dfc``'s)
+                   ``dfc`` = the paper's, ``dfc_tuned`` = ``vaicam tune-dfc``'s; with
+                   ``adaptive`` the PI is scheduled on a stiffness estimate,
+                   :mod:`vaicam.control.adaptive`, its nominal gains those of ``dfc_gains``)
 ``residual``       DFC + the residual optimizer of Algorithm 1 on a learned model
 ``residual_plus``  the same with the VAICAM+ additions (``cfg.optimizer_plus``)
 ``perfect``        DFC + the same optimizer on the simulator itself (no model)
@@ -73,6 +75,8 @@ class ControllerInfo:
     layout: str | None = None  # state layout of the model it needs; None = model-free
     dfc_gains: str = "dfc"     # config section of the DFC's PI gains (kp_mpn, ki_mpns)
     label: str = ""            # name in tables and plots ("" = the report's own label)
+    #: the DFC is the adaptive one (vaicam.control.adaptive, cfg.dfc_adaptive)
+    adaptive: bool = False
     #: kind ``plugin``: the policy class, and the sha256 of its source file
     factory: Any = field(default=None, compare=False, repr=False)
     fingerprint: str = ""
@@ -133,6 +137,11 @@ CONTROLLERS: dict[str, ControllerInfo] = {c.name: c for c in (
                    "residual", VAICAM_M_LAYOUT, dfc_gains="dfc_tuned"),
     ControllerInfo("vaicam_m_plus_tuned", "VAICAM-M with the bleed, on the tuned DFC",
                    "residual_plus", VAICAM_M_LAYOUT, dfc_gains="dfc_tuned"),
+    ControllerInfo("dfc_adaptive", "the DFC scheduled on an online contact-stiffness "
+                   "estimate, with the setpoint feedforward (cfg.dfc_adaptive; nominal gains "
+                   "cfg.dfc_tuned)", dfc_gains="dfc_tuned", adaptive=True),
+    ControllerInfo("vaicam_m_adaptive", "VAICAM-M on the adaptive DFC as its base",
+                   "residual", VAICAM_M_LAYOUT, dfc_gains="dfc_tuned", adaptive=True),
     ControllerInfo("perfect", "DFC + residual optimizer on the simulator itself "
                    "(one-step perfect-model reference, noise-free; no --model)", "perfect"),
     ControllerInfo("hybrid", "idealised hybrid force-impedance controller (the simulator's "

@@ -45,6 +45,15 @@ import math
 import numpy as np
 
 from vaicam.config import VaicamConfig
+from vaicam.control.adaptive import (
+    ADA_P,
+    ADA_S,
+    ada_contact,
+    ada_observe,
+    ada_reset,
+    adaptive_params,
+    adaptive_step,
+)
 from vaicam.control.chatter import CH_S
 from vaicam.control.dfc import (
     DFC_P,
@@ -93,13 +102,13 @@ FLAG_GOVERNOR = 4  # optimizer.set_previous(s[FC_S.gov_r], s[FC_S.gov_x])
 FC_P = slots("FC_P", f"dt thr approach_speed confirm drop lost tare_steps tare_min tare_max "
                      f"bias_confirm lift explore has_opt n_state z_slot zd_slot v_slot y_slot "
                      f"dzp_slot dfp_slot increment history bleed_gain bleed_min bleed_max "
-                     f"dfc:{DFC_P.N} gov:{GOV_P.N} sup:{SUP_P.N}")
+                     f"ada:{ADA_P.N} dfc:{DFC_P.N} gov:{GOV_P.N} sup:{SUP_P.N}")
 FC_S = slots("FC_S", f"mode z_cmd x_f residual spread fallback hold recovering "
                      f"contact_recoveries z_contact above measurement_faults hold_steps "
                      f"fallback_steps k_contact bled f_bias tare_left tare_sum tare_applied "
                      f"tare_change bias_run lift_run z_touch governor_steps n_tares "
                      f"tares:{TARE_MAX} z_prev dz_last f_last f_cur x_fp opt_x bleed_b gov_r "
-                     f"gov_x ref_m gov_out:2 dfc:{DFC_S.N} sup:{SUP_S.N}")
+                     f"gov_x ref_m gov_out:2 ada:{ADA_S.N} dfc:{DFC_S.N} sup:{SUP_S.N}")
 
 
 @law(inline=True)
@@ -216,6 +225,7 @@ def approach(p, s, z, f):
         s[FC_S.z_contact] = z
         s[FC_S.z_touch] = z
         dfc_reset(s[FC_S.dfc:FC_S.dfc + DFC_S.N], s[FC_S.z_cmd])
+        ada_contact(p[FC_P.ada:FC_P.ada + ADA_P.N], s[FC_S.ada:FC_S.ada + ADA_S.N])
         s[FC_S.bled] = 0.0
         contact_started(s[FC_S.sup:FC_S.sup + SUP_S.N])
         return
@@ -279,14 +289,24 @@ def fc_head(p, s, z, zd, v, f, f_ref, y, explore, state):
     s[FC_S.hold] = 0.0
     f_last = s[FC_S.f_last]
     s[FC_S.f_last] = f
+    ada = p[FC_P.ada + ADA_P.on] != 0.0      # the adaptive DFC (dfc_adaptive)
     if s[FC_S.mode] == APPROACH:
+        if ada:
+            ada_observe(p[FC_P.ada:FC_P.ada + ADA_P.N], s[FC_S.ada:FC_S.ada + ADA_S.N],
+                        z, zd, f)
         approach(p, s, z, f)
         return FC_DONE
     f = surface_check(p, s, z, f)
     if f != f:                                # the surface is gone or left: re-approach
         return FC_LOST
     s[FC_S.f_cur] = f
-    x_f = dfc_step(p[FC_P.dfc:FC_P.dfc + DFC_P.N], s[FC_S.dfc:FC_S.dfc + DFC_S.N], f_ref, f)
+    if ada:
+        x_f = adaptive_step(p[FC_P.ada:FC_P.ada + ADA_P.N], s[FC_S.ada:FC_S.ada + ADA_S.N],
+                            p[FC_P.dfc:FC_P.dfc + DFC_P.N], s[FC_S.dfc:FC_S.dfc + DFC_S.N],
+                            z, zd, f_ref, f)
+    else:
+        x_f = dfc_step(p[FC_P.dfc:FC_P.dfc + DFC_P.N], s[FC_S.dfc:FC_S.dfc + DFC_S.N], f_ref,
+                       f)
     s[FC_S.fallback] = 0.0
     if p[FC_P.has_opt] != 0.0:
         s[FC_S.x_fp] = x_f
@@ -401,6 +421,7 @@ def fc_reset(p, s, z_start):
     ds = s[FC_S.dfc:FC_S.dfc + DFC_S.N]
     for i in range(DFC_S.N):
         ds[i] = 0.0
+    ada_reset(p[FC_P.ada:FC_P.ada + ADA_P.N], s[FC_S.ada:FC_S.ada + ADA_S.N])
 
 
 def force_params(cfg: VaicamConfig, optimizer, layout: StateLayout | None,
@@ -443,6 +464,16 @@ def force_params(cfg: VaicamConfig, optimizer, layout: StateLayout | None,
     out[FC_P.bleed_gain] = float(getattr(optimizer, "bleed_rate_hz", 0.0)) * dt
     out[FC_P.bleed_min] = float(getattr(optimizer, "bleed_threshold", 0.0)) * rho
     out[FC_P.bleed_max] = float(getattr(optimizer, "bleed_max_m", 0.0))
+    # The adaptive DFC (vaicam.control.adaptive) where the controller's row asks for it.
+    ada = out[FC_P.ada:FC_P.ada + ADA_P.N]
+    adaptive_params(cfg, ada)
+    ada[ADA_P.on] = 1.0 if _row_is_adaptive(cfg) else 0.0
+
+
+def _row_is_adaptive(cfg: VaicamConfig) -> bool:
+    from vaicam.registry import controller_info
+
+    return controller_info(cfg.episode.controller).adaptive
 
 
 def _slot(name: str, kind=float):

@@ -60,6 +60,12 @@ FEATURES = {
                                                      "spread_weight": 0.5}}),
     "exploration": ("dfc", {"episode": {"exploration_m": 0.002}}),
     "static": ("vaicam", {"episode": {"speed_mps": 0.0, "static_duration_s": 0.2}}),
+    # issue 23: the suite's families, the adaptive DFC's optional parts
+    "ramp": ("dfc_adaptive", {"plant": {"surface": "ramp_1"}}),
+    "patch": ("vaicam_m_adaptive", {"plant": {"surface": "patch_0"}}),
+    "adaptive_guard": ("dfc_adaptive", {"plant": {"surface": "soft"},
+                                        "dfc_adaptive": {"guard_n": 0.5, "rate_limit_mps": 0.02,
+                                                         "feedforward": False}}),
 }
 PLUGIN = "examples/my_controller.py:SpeedScheduledFF"
 
