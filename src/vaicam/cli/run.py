@@ -123,7 +123,8 @@ def register(sub) -> None:
     s.set_defaults(func=cmd_simulate)
 
     c = sub.add_parser("collect", help="collect a dataset with the base controller (DFC)")
-    c.add_argument("--protocol", choices=("sma", "dma", "dma_surf", "test"), required=True)
+    c.add_argument("--protocol", choices=("sma", "dma", "dma_surf", "dma_suite", "test"),
+                   required=True)
     c.add_argument("--profile", choices=("quick", "paper"), default="paper")
     c.add_argument("--out", type=Path, required=True, help="dataset folder")
     c.add_argument("--seed", dest="seed_dataset", type=int, default=0, help="protocol seed")

@@ -361,7 +361,7 @@ def cmd_digests(args: argparse.Namespace) -> int:
 def register(sub) -> None:
     """Add the study commands to the ``vaicam`` subparsers."""
     for add in (_add_experiment, _add_reproduce, _add_headline, _add_bench, _add_faults, _add_tune_hybrid,
-                _add_tune_dfc, _add_tune_plus, _add_dfc_gain, _add_digests):
+                _add_tune_dfc, _add_tune_adaptive, _add_tune_plus, _add_dfc_gain, _add_digests):
         add(sub)
 
 
@@ -512,6 +512,67 @@ def _add_tune_dfc(sub) -> None:
     d.add_argument("--workers", type=int, default=None, help="worker processes (default: all)")
     d.add_argument("--no-progress", action="store_true")
     d.set_defaults(func=cmd_tune_dfc)
+
+
+def _add_tune_adaptive(sub) -> None:
+    d = sub.add_parser("tune-adaptive", help="choose the dfc_adaptive settings on the suite's "
+                                             "training plans (docs/dfc_adaptive.md; never a "
+                                             "test line or an unseen surface)")
+    d.add_argument("--out", type=Path, required=True, help="JSON file for the results")
+    d.add_argument("--profile", choices=("quick", "paper"), default="paper")
+    d.add_argument("--seed", type=int, default=0, help="dma_suite protocol seed")
+    d.add_argument("--fractions", type=_floats, default=None, metavar="G1,G2,...",
+                   help="fractions of the identified stability limit (default "
+                        "0.125,0.25,0.5,1,2)")
+    d.add_argument("--variants", default=None, metavar="V1,V2,...",
+                   help="plain, feedforward, guard, feedforward+guard (default: all)")
+    d.add_argument("--surfaces", default=None, metavar="S1,S2,...",
+                   help="only the plans on these training surfaces (default: every one)")
+    d.add_argument("--max-duration", type=float, default=10.0,
+                   help="shorten each training plan to this many seconds (default 10)")
+    d.add_argument("--config", type=Path, help="JSON config (partial ok)")
+    d.add_argument("--workers", type=int, default=None, help="worker processes (default: all)")
+    d.add_argument("--no-progress", action="store_true")
+    d.set_defaults(func=cmd_tune_adaptive)
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") \
+            from None
+
+
+def cmd_tune_adaptive(args: argparse.Namespace) -> int:
+    from vaicam.config import default_config, load_config_file
+    from vaicam.experiments.tune_adaptive import (
+        FRACTIONS,
+        VARIANTS,
+        to_markdown,
+        tune_adaptive,
+    )
+    from vaicam.io import atomic_write_json
+
+    workers = positive_workers(args)
+    cfg = load_config_file(args.config) if args.config else default_config()
+    variants = (tuple(v.strip() for v in args.variants.split(",") if v.strip())
+                if args.variants else tuple(VARIANTS))
+    surfaces = (tuple(s.strip() for s in args.surfaces.split(",") if s.strip())
+                if args.surfaces else None)
+    rep = tune_adaptive(args.profile, args.seed, cfg, args.max_duration, workers,
+                        progress=not args.no_progress, fractions=args.fractions or FRACTIONS,
+                        variants=variants, surfaces=surfaces)
+    atomic_write_json(args.out, rep)
+    print(to_markdown(rep))
+    b, c = rep["best"], rep["chosen"]
+    print(f"tune-adaptive: {len(rep['results'])} grid points x {len(rep['plans'])} training "
+          f"plans on {', '.join(rep['surfaces'])} in {rep['wall_time_s']:.0f} s; best "
+          f"{b['variant']} at {b['settings']['stability_fraction']:g} "
+          f"({b['rmse_mean_n']:.4f} N); chosen (gain margin {rep['margin']:g}) "
+          f"{c['variant']} at {c['settings']['stability_fraction']:g}: mean RMSE "
+          f"{c['rmse_mean_n']:.4f} N -> {args.out}")
+    return 0
 
 
 def _add_tune_plus(sub) -> None:

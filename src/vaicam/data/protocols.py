@@ -20,6 +20,12 @@ dataset whatever the number of workers or the order in which episodes finish.
           ``pad``, ``mu_ramp``) for the training and for the validation
           episodes; the unseen surfaces (``soft``, ``slippery``, ``rough``)
           are never used.
+``dma_suite`` DMA training data on the surface suite's training surfaces (issue 23): the
+          ``dma`` plans (its own seed stream) with ``params["surface"]`` cycling over
+          ``vaicam.surfaces.SUITE_TRAINING`` (``default`` and the families' training
+          seeds) for the training and the validation episodes; the suite's unseen
+          surfaces are never used. With the ``mixed`` variant, the data of VAICAM-M and
+          VAICAM on the suite (``dma_surf``-style).
 ``test``  110 straight lines of 1.2 m, 10 at each of the 11 test speeds, with
           sinusoidal force references m in [8, 16] N, a in [2, 6] N, f in
           [0.1, 0.5] Hz, random phase; executed with the DFC.
@@ -65,9 +71,9 @@ import numpy as np
 from vaicam.errors import ConfigError
 
 TEST_SPEEDS_MPS = (0.01, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50)
-PROTOCOLS = ("sma", "dma", "dma_surf", "test")
+PROTOCOLS = ("sma", "dma", "dma_surf", "dma_suite", "test")
 PROFILES = ("quick", "paper")
-_PROTOCOL_SALT = {"sma": 11, "dma": 22, "test": 33, "dma_surf": 44}
+_PROTOCOL_SALT = {"sma": 11, "dma": 22, "test": 33, "dma_surf": 44, "dma_suite": 55}
 
 
 @dataclass(frozen=True)
@@ -163,7 +169,7 @@ def register_data_variant(variant: DataVariant) -> None:
     DATA_VARIANTS[variant.name] = variant
 DEFAULT_DATA_VARIANT = "paper"
 #: Protocols whose data depend on the variant (the test set never explores).
-TRAINING_PROTOCOLS = ("sma", "dma", "dma_surf")
+TRAINING_PROTOCOLS = ("sma", "dma", "dma_surf", "dma_suite")
 
 
 def data_variant(name: str) -> DataVariant:
@@ -257,6 +263,27 @@ def plan_dma_surf(sizes: ProfileSizes, seed: int,
     return plans
 
 
+def plan_dma_suite(sizes: ProfileSizes, seed: int,
+                   variant: DataVariant = _PAPER) -> list[EpisodePlan]:
+    """The DMA plans spread over the suite's training surfaces (``params["surface"]``)."""
+    from vaicam.surfaces import SUITE_TRAINING
+
+    return on_surfaces(plan_dma(sizes, seed, variant, protocol="dma_suite"), sizes.dma_train,
+                       SUITE_TRAINING, "dmsu_")
+
+
+def on_surfaces(plans: list[EpisodePlan], n_train: int, surfaces, prefix: str
+                ) -> list[EpisodePlan]:
+    """``plans`` (training first, then validation) with ``params["surface"]`` cycling over
+    ``surfaces``, separately for the two splits; names ``prefix...``."""
+    out = []
+    for i, p in enumerate(plans):
+        j = i if i < n_train else i - n_train
+        out.append(EpisodePlan(p.name.replace("dma_", prefix, 1), p.split, p.motion, p.seed,
+                               {**p.params, "surface": surfaces[j % len(surfaces)]}))
+    return out
+
+
 def plan_test(sizes: ProfileSizes, seed: int, variant: DataVariant = _PAPER) -> list[EpisodePlan]:
     del variant  # the test set is executed with the DFC alone, whatever the variant
     speeds = sizes.test_speeds
@@ -282,4 +309,4 @@ def plan_protocol(protocol: str, profile: str, seed: int = 0,
         raise ConfigError(f"unknown profile {profile!r}; valid profiles: {', '.join(PROFILES)}")
     sizes = SIZES[profile]
     return {"sma": plan_sma, "dma": plan_dma, "dma_surf": plan_dma_surf,
-            "test": plan_test}[protocol](sizes, seed, explore)
+            "dma_suite": plan_dma_suite, "test": plan_test}[protocol](sizes, seed, explore)

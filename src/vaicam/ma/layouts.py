@@ -125,7 +125,7 @@ def derived_column(name: str, source: np.ndarray) -> np.ndarray:
 
 SMA = StateLayout("sma", ("z_m", "zdot_mps", "f_z_n"), training_protocols=("sma",))
 DMA = StateLayout("dma", ("z_m", "zdot_mps", "v_tan_mps", "f_z_n"),
-                  training_protocols=("dma", "dma_surf"))
+                  training_protocols=("dma", "dma_surf", "dma_suite"))
 DMAP = StateLayout("dmap", ("z_m", "zdot_mps", "v_tan_mps", "y_m", "f_z_n"),
                    training_protocols=("dma_surf", "dma"))
 # Markov variants (issue 13): the command increment and a one-step history as inputs.
@@ -133,7 +133,8 @@ DMA_INC = StateLayout("dma_inc", ("z_m", "zdot_mps", "v_tan_mps", "f_z_n"), "dz_
                       training_protocols=("dma", "dma_surf"), data_variant="mixed")
 DMA_HIST = StateLayout("dma_hist", ("z_m", "zdot_mps", "v_tan_mps", "dz_cmd_prev_m",
                                     "df_prev_n", "f_z_n"), "dz_cmd_m",
-                       training_protocols=("dma", "dma_surf"), data_variant="mixed")
+                       training_protocols=("dma", "dma_surf", "dma_suite"),
+                       data_variant="mixed")
 DMA_HIST_NOZ = StateLayout("dma_hist_noz", ("zdot_mps", "v_tan_mps", "dz_cmd_prev_m",
                                             "df_prev_n", "f_z_n"), "dz_cmd_m",
                            training_protocols=("dma", "dma_surf"), data_variant="mixed")
