@@ -21,6 +21,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from vaicam.io import output_folder
 
     if args.which == "extensions":
+        if args.surfaces == "suite":
+            return cmd_suite(args)
         return cmd_extensions(args)
     if args.which == "control":
         _control_controllers(args)
@@ -138,6 +140,38 @@ def ext_sizes_of(args: argparse.Namespace):
     if per < 1 or not speeds:
         raise ConfigError("--per-speed must be >= 1 and --speeds not empty")
     return ExtSizes(speeds, per)
+
+
+def cmd_suite(args: argparse.Namespace) -> int:
+    """``vaicam experiment extensions --surfaces suite``: Experiment III on the surface suite."""
+    from vaicam.experiments.experiment_control import check_controllers
+    from vaicam.experiments.experiment_suite import (
+        SUITE_CONTROLLERS,
+        run_experiment_suite,
+        suite_table_markdown,
+    )
+    from vaicam.io import output_folder
+
+    if args.sma or args.dma or args.dma_m:
+        raise ConfigError("--surfaces suite trains its own models on the suite's data "
+                          "(OUT/models); --sma, --dma and --dma-m do not apply")
+    ctrls = (tuple(c.strip() for c in args.controllers.split(",") if c.strip())
+             if args.controllers else SUITE_CONTROLLERS)
+    ctrls = check_controllers(ctrls, SUITE_CONTROLLERS)
+    if args.model_seeds < 1:
+        raise ConfigError("--model-seeds must be >= 1")
+    cfg = resolve_config(args)
+    workers = positive_workers(args)
+    sizes = ext_sizes_of(args)
+    with output_folder(args.out):
+        suite = run_experiment_suite(args.profile, args.out, cfg=cfg,
+                                     model_seeds=tuple(range(args.model_seeds)),
+                                     controllers=ctrls, sizes=sizes, workers=workers,
+                                     progress=not args.no_progress,
+                                     executor=executor_of(args))
+    print(suite_table_markdown(suite))
+    print(f"-> {args.out} ({suite['wall_time_s']:.0f} s)")
+    return 0
 
 
 def cmd_extensions(args: argparse.Namespace) -> int:
@@ -379,7 +413,13 @@ def _add_experiment(sub) -> None:
     e.add_argument("--dma-m", type=Path, dest="dma_m",
                    help="extensions: the VAICAM-M model folder (layout dma_hist)")
     e.add_argument("--surfaces", default=None,
-                   help="extensions: comma-separated subset of default,soft,pad_mu")
+                   help="extensions: comma-separated subset of default,soft,pad_mu; or "
+                        "'suite': the surface suite (vaicam.surfaces.SUITE: training and "
+                        "unseen surfaces, the models trained on the suite's data, "
+                        "--model-seeds of them)")
+    e.add_argument("--model-seeds", type=int, default=3, dest="model_seeds",
+                   help="extensions --surfaces suite: training seeds per learned model "
+                        "(default 3)")
     e.add_argument("--speeds", default=None,
                    help="extensions: comma-separated subset of speeds [m/s] (reduced run)")
     e.add_argument("--per-speed", type=int, default=None, dest="per_speed",

@@ -29,11 +29,13 @@ from vaicam.runner import run_tasks
 
 #: The data protocol each layout trains on.
 
-def data_dir_of(root: Path, layout: str, variant: str) -> tuple[Path, str]:
-    """Where ``layout``'s training data live in a study folder, and their variant."""
+def data_dir_of(root: Path, layout: str, variant: str,
+                protocol: str | None = None) -> tuple[Path, str]:
+    """Where ``layout``'s training data live in a study folder, and their variant
+    (``protocol``: one of the layout's training protocols instead of its first)."""
     lay = LAYOUTS[layout]
     v = lay.data_variant or variant      # a layout's own variant: root/<variant>/data/...
-    proto = lay.protocol
+    proto = protocol or lay.protocol
     return (root / "data" / proto if v == variant else root / v / "data" / proto), v
 
 
@@ -99,10 +101,12 @@ def ensure_seeded_models(root: Path, layouts, data_profile: str, cfg: VaicamConf
                          progress: bool = True, executor=None,
                          given: dict[str, str | Path] | None = None,
                          epochs: int | None = None,
-                         variant: str = DEFAULT_DATA_VARIANT) -> dict[str, list[Path]]:
+                         variant: str = DEFAULT_DATA_VARIANT,
+                         protocol: str | None = None) -> dict[str, list[Path]]:
     """Like :func:`ensure_models`, with one model per training seed in ``train_seeds``
     (all on the data of ``seed``; folders :func:`model_folder`). A layout in ``given``
-    is that one folder (one model, whatever ``train_seeds``)."""
+    is that one folder (one model, whatever ``train_seeds``). ``protocol``: the data
+    protocol of every layout (one of its training protocols; default: its first)."""
     given = dict(given or {})
     out: dict[str, list[Path]] = {}
     todo = []
@@ -112,8 +116,10 @@ def ensure_seeded_models(root: Path, layouts, data_profile: str, cfg: VaicamConf
             load_checkpoint(given[name], expected_layout=name)     # fail early, one line
             out[name] = [Path(given[name])]
             continue
-        proto = LAYOUTS[name].protocol
-        data, v = data_dir_of(root, name, variant)
+        proto = protocol or LAYOUTS[name].protocol
+        if proto not in LAYOUTS[name].training_protocols:
+            raise VaicamError(f"layout {name!r} does not train on {proto!r} data")
+        data, v = data_dir_of(root, name, variant, proto)
         if not dataset_is_complete(data, proto, data_profile, seed, v):
             collect(proto, data_profile, data, seed=seed, workers=workers, cfg=cfg,
                     progress=progress, executor=executor, variant=v)

@@ -47,6 +47,8 @@ BUILTIN: Mapping[str, Style] = {
     "vaicam_m_plus": Style("#c49c94", "--", "v"),   # light brown
     "vaicam_m_tuned": Style("#006d2c", "-.", "s"),  # dark green
     "vaicam_m_plus_tuned": Style("#74c476", "-.", "v"),  # light green
+    "dfc_adaptive": Style("#2f4b7c", "-", "D"),     # slate blue
+    "vaicam_m_adaptive": Style("#ffbb78", "-", "P"),  # light orange
     "perfect": Style("#000000", ":", "x"),          # black, dotted
     "hybrid": Style("#e377c2", "-.", "d"),          # pink
     "sma": Style("#ff7f0e", "-", "^"),
@@ -63,7 +65,8 @@ LABELS: Mapping[str, str] = {
     "dfc": "DFC (paper)", "dfc_tuned": "DFC tuned", "oracle": "ORACLE", "vaicam": "VAICAM",
     "vaicam_plus": "VAICAM+", "vaicam_p": "VAICAM-P", "vaicam_m": "VAICAM-M",
     "vaicam_m_plus": "VAICAM-M+", "vaicam_m_tuned": "VAICAM-M tuned",
-    "vaicam_m_plus_tuned": "VAICAM-M+ tuned", "perfect": "perfect", "hybrid": "hybrid",
+    "vaicam_m_plus_tuned": "VAICAM-M+ tuned", "dfc_adaptive": "DFC adaptive",
+    "vaicam_m_adaptive": "VAICAM-M adaptive", "perfect": "perfect", "hybrid": "hybrid",
     "sma": "SMA", "dma": "DMA",
 }
 
