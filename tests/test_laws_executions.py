@@ -47,7 +47,8 @@ UNCOMPILED = sorted({*(f"{n}/nominal" for n in CONTROLLERS),
                      "vaicam/encoder", "vaicam/pad_mu", "dfc/critical_damping",
                      "vaicam_plus/lookahead", "perfect/horizon", "dfc/exploration",
                      "oracle/setpoint_beta", "vaicam/chatter_fallback", "plugin/nominal",
-                     "dfc_adaptive/ramp", "dfc_adaptive/adaptive_guard"})
+                     "dfc_adaptive/ramp", "dfc_adaptive/adaptive_guard",
+                     "vaicam_m_plus/markov_lookahead"})
 
 
 def test_the_cases_cover_every_registry_row_and_fault_kind():
@@ -85,6 +86,8 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
     # faults are seen, the features take their paths
     base = compiled["vaicam/nominal"]["columns"]
     assert compiled["dfc/nominal"]["columns"] != base
+    assert compiled["vaicam_m_plus/markov_lookahead"]["columns"] != \
+        compiled["vaicam_m_plus/nominal"]["columns"]
     for k in ("vaicam/encoder", "vaicam/pad_mu", "vaicam_plus/lookahead",
               "vaicam/chatter_fallback", *(f"vaicam/fault:{f}" for f in FAULT_KINDS)):
         assert compiled[k]["columns"] != base, k

@@ -81,11 +81,11 @@ def make_residual_controller(cfg: VaicamConfig, model_dir: str | Path | None,
         from vaicam.control.optimizer_plus import EnsembleRollout, VaicamPlusOptimizer
 
         plus = cfg.optimizer_plus
-        if plus.lookahead_steps > 1 and (predictor.layout.increment
-                                         or predictor.layout.lag > 0):
+        lay = predictor.layout
+        if plus.lookahead_steps > 1 and lay.lag > 0 and not lay.increment:
             raise ConfigError(f"optimizer_plus.lookahead_steps > 1 is not implemented for "
-                              f"the Markov layout {predictor.layout.name!r} (its history "
-                              "inputs are not rolled); use lookahead_steps 1")
+                              f"the layout {lay.name!r} (a history without the increment "
+                              "action is not rolled); use lookahead_steps 1")
         rollout = EnsembleRollout(model) if plus.lookahead_steps > 1 else None
         return (VaicamPlusOptimizer(cfg.optimizer, plus, predictor, rollout=rollout),
                 predictor.layout)

@@ -28,7 +28,11 @@ with three switchable additions, all configured by
 
 3. **Lookahead** (``lookahead_steps`` H > 1): each candidate setpoint is held for H
    steps and the model is rolled on its own full-state predictions
-   (``s_{j+1} = s_j + delta_s_hat(s_j, x_f + r)``); the force term is the mean over
+   (``s_{j+1} = s_j + delta_s_hat(s_j, x_f + r)``; for the Markov layouts, whose action
+   is the increment against the command of the step before, the increment is
+   ``x_f + r - z_cmd(k-1)`` at the first step and 0 after, and the history entries of
+   the rolled state are set exactly: the increment just applied and the force change
+   just predicted); the force term is the mean over
    ``j = 1..H`` of ``|f_ref - f_hat_j|`` ('uniform') or ``|f_ref - f_hat_H|``
    ('terminal'), with ``f_ref`` held (the optimizer only knows the present
    reference). Needs a :class:`DeltaStatePredictor` (``rollout=``), e.g.
@@ -155,6 +159,14 @@ class VaicamPlusOptimizer(ResidualOptimizer):
             self._D = np.empty((n, ns))       # predicted deltas
             self._sp_roll = np.empty(n)
             self._fi = predictor.layout.force_index
+            lay = predictor.layout
+            cols = lay.state_columns
+            # Markov layouts (issue 23): the action is the increment against the command
+            # of the step before; the history entries are rolled exactly (below)
+            self._inc = lay.increment
+            self._dzp = cols.index("dz_cmd_prev_m") if "dz_cmd_prev_m" in cols else -1
+            self._dfp = cols.index("df_prev_n") if "df_prev_n" in cols else -1
+            self._zero = np.zeros(n)
 
     def with_predictor(self, predictor: ForcePredictor) -> VaicamPlusOptimizer:
         """A new VAICAM+ optimizer with this one's settings on another ``predictor``."""
@@ -182,9 +194,29 @@ class VaicamPlusOptimizer(ResidualOptimizer):
         aerr.fill(0.0)
         H = self._H
         roll = self.rollout.predict_delta_state
+        inc = self._inc
+        ref = float(getattr(self.predictor, "reference_m", 0.0)) if inc else 0.0
+        saved = getattr(self.rollout, "reference_m", 0.0)
         for j in range(H):
-            roll(S, z, D, sp)
+            if inc:
+                # the candidate is held: its increment is z - ref at the first step, 0 after
+                self.rollout.reference_m = ref if j == 0 else 0.0
+                roll(S, z if j == 0 else self._zero[:k], D, sp)
+            else:
+                roll(S, z, D, sp)
             np.add(S, D, out=S)
+            if inc:
+                # the history of the next step is known exactly: the increment just
+                # applied and the force change just predicted
+                if self._dzp >= 0:
+                    if j == 0:
+                        np.subtract(z, ref, out=S[:, self._dzp])
+                    else:
+                        S[:, self._dzp] = 0.0
+                if self._dfp >= 0:
+                    np.copyto(S[:, self._dfp], D[:, fi])
+                if j == H - 1:
+                    self.rollout.reference_m = saved
             if j == 0:
                 np.copyto(self._mean[:k], S[:, fi])
                 np.copyto(self._spread[:k], sp[:k])
