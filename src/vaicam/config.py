@@ -157,7 +157,7 @@ class DFCAdaptiveConfig:
                         doc="[kg] the tip's effective mass along the normal: 1/(J M^-1 "
                             "J^T)_zz of the Panda model at the line's middle (4.3-5.5 kg "
                             "along the line)")
-    stability_fraction: float = _f(0.25, lo=0.0, hi=10.0, lo_open=True,
+    stability_fraction: float = _f(0.5, lo=0.0, hi=10.0, lo_open=True,
                                    doc="the integral gain at most this fraction of the "
                                        "identified loop's stability limit (tuned: vaicam "
                                        "tune-adaptive)")
@@ -185,7 +185,7 @@ class DFCAdaptiveConfig:
     gain_doubling_s: float = _f(0.1, lo=0.0, hi=100.0,
                                 doc="[s] the scheduled integral gain falls at once and rises "
                                     "at most this fast (doubling time; 0 = at once)")
-    guard_n: float = _f(0.0, lo=0.0, hi=100.0,
+    guard_n: float = _f(1.0, lo=0.0, hi=100.0,
                         doc="[N] transition guard: where the RMS error of the model's "
                             "force-difference prediction exceeds this (14 x noise_n), the "
                             "integral gain drops to the paper's (0 = off)")
