@@ -5,7 +5,7 @@ module              sub-commands
 ==================  ====================================================
 ``cli.run``         ``simulate``, ``collect``, ``train``
 ``cli.study``       ``experiment``, ``reproduce``, ``headline``, ``bench``, ``faults``,
-                    ``tune-hybrid``, ``tune-dfc``, ``tune-plus``, ``dfc-gain``
+                    ``tune-hybrid``, ``tune-dfc``, ``tune-adaptive``, ``tune-plus``, ``dfc-gain``
 ``cli.ecosystem``   ``export``, ``render``, ``export-trace``
 ==================  ====================================================
 

@@ -1,5 +1,5 @@
 """The study commands: ``experiment``, ``reproduce``, ``headline``, ``bench``, ``faults``
-and the tunings (``tune-hybrid``, ``tune-dfc``, ``tune-plus``, ``dfc-gain``)."""
+and the tunings (``tune-hybrid``, ``tune-dfc``, ``tune-adaptive``, ``tune-plus``, ``dfc-gain``)."""
 
 from __future__ import annotations
 
