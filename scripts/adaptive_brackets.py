@@ -66,7 +66,7 @@ def main() -> None:
     tasks = [(cfg_d, ki, s, p.to_dict()) for s in SURFACES for ki in kis for p in plans]
     out = run_tasks(_episode, tasks, workers=a.workers, desc="brackets", progress=False)
     pa = np.zeros(ADA_P.N)
-    adaptive_params(cfg, pa)
+    adaptive_params(from_dict({"episode": {"controller": "dfc_adaptive"}}, cfg), pa)
     rep, i = {}, 0
     for s, (k, b) in SURFACES.items():
         rows = {}

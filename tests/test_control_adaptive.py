@@ -22,7 +22,8 @@ from vaicam.rollout.episode import run_episode
 
 def _params(cfg=None):
     p = np.zeros(ADA_P.N)
-    adaptive_params(cfg or default_config(), p)
+    cfg = cfg or default_config()
+    adaptive_params(override(cfg, "episode", controller="dfc_adaptive"), p)
     p[ADA_P.on] = 1.0
     return p
 

@@ -366,18 +366,23 @@ def adaptive_step(p, s, dp, ds, z, zd, f_ref, f):
 
 
 def adaptive_params(cfg, out: np.ndarray) -> None:
-    """Fill :data:`ADA_P` from ``cfg.dfc_adaptive``, ``cfg.dfc_tuned`` (the nominal gains)
-    and the impedance's z stiffness and damping (``out[on]`` is set by the caller)."""
+    """Fill :data:`ADA_P` from ``cfg.dfc_adaptive``, the nominal gains (the DFC section of
+    the controller's row: ``dfc_tuned`` for the adaptive rows,
+    :func:`~vaicam.control.dfc.dfc_config_for`) and the impedance's z stiffness and
+    damping (``out[on]`` is set by the caller)."""
+    from vaicam.control.dfc import dfc_config_for
+
     a = cfg.dfc_adaptive
     imp = cfg.impedance
     K = imp.k_trans_npm
     keq_nom = K * a.k_nominal_npm / (K + a.k_nominal_npm)
+    nominal = dfc_config_for(cfg)
     out[ADA_P.K] = K
     out[ADA_P.D] = (imp.damping_ratio * math.sqrt(K) if imp.damping_mode == "paper"
                     else 2.0 * imp.damping_ratio * math.sqrt(K * a.mass_kg))
     out[ADA_P.m] = a.mass_kg
-    out[ADA_P.wc_nom] = cfg.dfc_tuned.ki_mpns * keq_nom
-    out[ADA_P.kp_keq] = cfg.dfc_tuned.kp_mpn * keq_nom
+    out[ADA_P.wc_nom] = nominal.ki_mpns * keq_nom
+    out[ADA_P.kp_keq] = nominal.kp_mpn * keq_nom
     out[ADA_P.g_stab] = a.stability_fraction
     out[ADA_P.delay] = a.delay_periods
     out[ADA_P.window] = float(a.window)
