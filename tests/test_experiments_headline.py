@@ -109,3 +109,24 @@ def test_the_source_line_names_the_runs_commit_or_says_it_is_not_recorded(run_di
     assert main(["headline", "--run", str(run_dir)]) == 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "records no git commit" in err[0]
+
+
+def test_an_fci_run_fills_its_own_block_with_true_and_measured(tmp_path, capsys):
+    from vaicam.experiments.headline import MARKS
+
+    res = _results()
+    res["plant_hardware"] = "fci"
+    res["control"]["rmse_true_n"] = {k: [0.5 * x for x in v]
+                                     for k, v in res["control"]["rmse_n"].items()}
+    run = tmp_path / "fci"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps(res))
+    start, end = MARKS["fci"]
+    readme = tmp_path / "README.md"
+    readme.write_text(README + f"\n{start}\n{end}\n")
+    assert main(["headline", "--run", str(run), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert "old table" in text                      # the ideal block is untouched
+    block = text.split(start)[1].split(end)[0]
+    assert "`fci` plant" in block and "| 0.2 | 0.75 / 1.5 | 0.0305 / 0.061 |" in block
+    assert "On the true force VAICAM has a lower RMSE than DFC (paper) at 3/3" in block

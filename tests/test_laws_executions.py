@@ -42,11 +42,13 @@ def _uncompiled(names: list[str]) -> dict:
 ALL = D.cases("all")
 #: Uncompiled runs are slow: every registry row (nominal) and every fault kind, and the
 #: features that take their own code paths.
+FAULTED = D.FAULTED_CONTROLLER
 UNCOMPILED = sorted({*(f"{n}/nominal" for n in CONTROLLERS),
-                     *(f"vaicam/fault:{k}" for k in FAULT_KINDS),
+                     *(f"{FAULTED}/fault:{k}" for k in FAULT_KINDS),
                      "vaicam/encoder", "vaicam/pad_mu", "dfc/critical_damping",
                      "vaicam_plus/lookahead", "perfect/horizon", "dfc/exploration",
-                     "oracle/setpoint_beta", "vaicam/chatter_fallback", "plugin/nominal",
+                     "oracle/setpoint_beta", f"{FAULTED}/chatter_fallback", "plugin/nominal",
+                     "vaicam/fci", "dfc/fci_abort", "dfc/wavy",
                      "dfc_adaptive/ramp", "dfc_adaptive/adaptive_guard",
                      "vaicam_m_plus/markov_lookahead"})
 
@@ -54,8 +56,8 @@ UNCOMPILED = sorted({*(f"{n}/nominal" for n in CONTROLLERS),
 def test_the_cases_cover_every_registry_row_and_fault_kind():
     assert {f"{n}/nominal" for n in CONTROLLERS} <= set(ALL)
     assert {f"{n}/faulted" for n in CONTROLLERS} <= set(ALL)
-    assert {f"vaicam/fault:{k}" for k in FAULT_KINDS} == {k for k in ALL if ":" in k
-                                                          and k.startswith("vaicam/fault")}
+    assert {f"{FAULTED}/fault:{k}" for k in FAULT_KINDS} == {
+        k for k in ALL if ":" in k and k.startswith(f"{FAULTED}/fault")}
     assert set(UNCOMPILED) <= set(ALL)
 
 
@@ -85,17 +87,30 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
     # a case that changed nothing would test nothing: the learned controllers act, the
     # faults are seen, the features take their paths
     base = compiled["vaicam/nominal"]["columns"]
-    assert compiled["dfc/nominal"]["columns"] != base
+    safe = compiled[f"{FAULTED}/nominal"]["columns"]
+    assert compiled["dfc/nominal"]["columns"] != base and safe != base
     assert compiled["vaicam_m_plus/markov_lookahead"]["columns"] != \
         compiled["vaicam_m_plus/nominal"]["columns"]
-    for k in ("vaicam/encoder", "vaicam/pad_mu", "vaicam_plus/lookahead",
-              "vaicam/chatter_fallback", *(f"vaicam/fault:{f}" for f in FAULT_KINDS)):
+    for k in ("vaicam/encoder", "vaicam/pad_mu"):
         assert compiled[k]["columns"] != base, k
+    assert compiled["vaicam_plus/lookahead"]["columns"] != compiled["vaicam_plus/nominal"][
+        "columns"]
+    assert compiled["vaicam_plus/supervisor_off"]["columns"] != compiled["vaicam_plus/nominal"][
+        "columns"]
+    for k in (f"{FAULTED}/chatter_fallback", *(f"{FAULTED}/fault:{f}" for f in FAULT_KINDS)):
+        assert compiled[k]["columns"] != safe, k
     assert compiled["dfc/exploration"]["columns"] != compiled["dfc/nominal"]["columns"]
     assert compiled["dfc_adaptive/nominal"]["columns"] != compiled["dfc_tuned/nominal"]["columns"]
     assert compiled["vaicam_m_adaptive/nominal"]["columns"] != \
         compiled["dfc_adaptive/nominal"]["columns"]
-    assert compiled["vaicam/fault:nan_model"]["metrics"]["fallback_steps"] > 0
+    assert compiled[f"{FAULTED}/fault:nan_model"]["metrics"]["fallback_steps"] > 0
+    assert compiled[f"{FAULTED}/chatter_fallback"]["metrics"]["chatter_fallback_steps"] > 0
+    assert compiled[f"{FAULTED}/nominal"]["metrics"]["faults_detected"].get("model_error")
+    assert compiled["vaicam/fci"]["columns"] != base
+    assert compiled["vaicam/fci"]["metrics"]["lost_cycles"] > 0
+    assert compiled["dfc_tuned/fci_tuned"]["columns"] != compiled["dfc_tuned/nominal"]["columns"]
+    assert compiled["dfc/fci_abort"]["metrics"]["status"] == "communication_constraints_violation"
+    assert compiled["dfc/wavy"]["columns"] != compiled["dfc/nominal"]["columns"]
 
 
 def test_recorded_digests_hold_on_this_cpu(compiled):
@@ -122,3 +137,34 @@ def test_every_module_with_a_law_stamps_the_compiled_cache():
         importlib.import_module(info.name)
     modules = {name.split(":")[0] for name in jit.LAWS}
     assert modules and modules <= set(jit.LAW_MODULES), modules - set(jit.LAW_MODULES)
+
+
+def test_a_read_only_install_caches_in_the_users_cache_folder(monkeypatch, tmp_path):
+    """Where the package's own folder is not writable, the compiled laws go to
+    ~/.cache/vaicam/numba (or NUMBA_CACHE_DIR when set)."""
+    if not jit.COMPILED:
+        pytest.skip("uncompiled: nothing is cached")
+    real_makedirs = os.makedirs
+
+    def refuse_package(path, *a, **k):
+        if str(path).startswith(jit._PKG_DIR):
+            raise PermissionError(path)
+        return real_makedirs(path, *a, **k)
+
+    monkeypatch.setattr(os, "makedirs", refuse_package)
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    saved = list(jit._LOCATOR_DIR)
+    jit._LOCATOR_DIR.clear()
+    try:
+        where = Path(jit._VaicamCacheLocator._choose())
+    finally:
+        jit._LOCATOR_DIR[:] = saved
+    assert where.parent == tmp_path / "cache" / "vaicam" / "numba" and where.is_dir()
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
+    jit._LOCATOR_DIR.clear()
+    try:
+        where = Path(jit._VaicamCacheLocator._choose())
+    finally:
+        jit._LOCATOR_DIR[:] = saved
+    assert where.parent == tmp_path / "mine"

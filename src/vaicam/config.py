@@ -55,6 +55,10 @@ def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
 ENCODER_RESOLUTION_RAD = 2.0 * math.pi / 2**19
 ENCODER_NOISE_STD_RAD = ENCODER_RESOLUTION_RAD / math.sqrt(12.0)
 
+#: Plant profiles (``plant.hardware``): the paper's idealised plant and a Panda through
+#: libfranka's FCI with a Bota F/T sensor (docs/design.md section 23).
+HARDWARE_PROFILES = ("ideal", "fci")
+
 
 @dataclass(frozen=True)
 class PlantConfig:
@@ -94,6 +98,43 @@ class PlantConfig:
     encoder_noise_std_rad: float = _f(ENCODER_NOISE_STD_RAD, lo=0.0, hi=0.01,
                                       doc="Gaussian noise on each joint angle, on top of the "
                                           "quantisation")
+    hardware: str = _f("ideal", choices=HARDWARE_PROFILES,
+                       doc="plant profile: 'ideal' (the paper's reproduction: the torque acts "
+                           "in the period it is computed, the F/T reading is one sample old "
+                           "and unfiltered, no command is lost) or 'fci' (a Panda through "
+                           "libfranka with a Bota F/T sensor: the fci_* and ft_sensor_* "
+                           "fields below; docs/design.md section 23)")
+    fci_command_delay_periods: int = _f(1, lo=0, hi=1,
+                                        doc="[periods] 'fci': the torque computed from the state "
+                                            "of period k acts from the next tick on (libfranka "
+                                            "docs, control loop); 0 = in the same period")
+    fci_torque_cutoff_hz: float = _f(100.0, lo=1.0, hi=1000.0,
+                                     doc="[Hz] 'fci': libfranka's first-order low-pass on the "
+                                         "commanded torques (kDefaultCutoffFrequency, "
+                                         "lowpass_filter.h); 1000 (kMaxCutoffFrequency) = off")
+    fci_lost_cycle_rate: float = _f(0.02, lo=0.0, hi=0.99,
+                                    doc="'fci': share of periods whose command does not reach "
+                                        "the robot, which keeps the last one it received "
+                                        "(~2 % expected on a Panda: franka_ros issue #322); "
+                                        "seeded per episode")
+    fci_lost_cycles_abort: int = _f(20, lo=1, hi=1000,
+                                    doc="'fci': this many lost commands in a row stop the "
+                                        "robot (communication_constraints_violation; Polymetis "
+                                        "troubleshooting docs); the episode ends")
+    ft_sensor_latency_s: float = _f(0.001, lo=0.0, hi=0.01,
+                                    doc="[s] 'fci': transport latency of the F/T sample beyond "
+                                        "the one-period structure of the plant, rounded up to "
+                                        "whole periods (EtherCAT at 1 kHz: one cycle)")
+    ft_sensor_fir_taps: int = _f(2, lo=1, hi=4,
+                                 doc="'fci': the F/T sensor's internal low-pass as a moving "
+                                     "average of this many 1 kHz samples (2: -3 dB at 250 Hz, "
+                                     "the Bota sensor's 252 Hz FIR cutoff at 1 kHz; 1 = off)")
+    table_waviness_amp_m: float = _f(0.0, lo=0.0, hi=0.005,
+                                     doc="[m] optional (any profile, off by default): the table "
+                                         "height varies along y as amp sin(2 pi y / "
+                                         "wavelength); the contact normal stays vertical")
+    table_waviness_wavelength_m: float = _f(0.2, lo=0.01, hi=10.0,
+                                            doc="[m] wavelength of the table waviness")
 
 
 
@@ -223,6 +264,28 @@ class DFCAdaptiveConfig:
 
 
 @dataclass(frozen=True)
+class DFCTunedFciConfig:
+    """The ``dfc_tuned`` gains on the ``fci`` plant (``plant.hardware = "fci"``): the same
+    rule as :class:`DFCTunedConfig` (``vaicam tune-dfc --plant fci``: DMA training plans
+    only, gain margin 2), on that plant (docs/dfc_tuned.md)."""
+
+    kp_mpn: float = _f(1e-4, lo=0.0, hi=1e-2, doc="proportional gain [m/N] (tuned on the "
+                                                   "fci plant)")
+    ki_mpns: float = _f(0.064, lo=0.0, hi=10.0, doc="integral gain [m/(N s)] (tuned on the "
+                                                         "fci plant: 32 x the paper's, time "
+                                                         "constant ~9 ms)")
+
+
+#: The config section of the ``dfc_tuned`` gains per plant profile (``plant.hardware``).
+DFC_TUNED_SECTIONS = {"ideal": "dfc_tuned", "fci": "dfc_tuned_fci"}
+
+
+def dfc_tuned_section(hardware: str) -> str:
+    """The section holding the ``dfc_tuned`` gains tuned for plant profile ``hardware``."""
+    return DFC_TUNED_SECTIONS[hardware]
+
+
+@dataclass(frozen=True)
 class SupervisorConfig:
     """Safety supervisor: sensor sanity, sensor tare, model trust, chatter
     (``vaicam.control.supervisor``).
@@ -296,6 +359,23 @@ class SupervisorConfig:
                              doc="[s] the model is trusted again only after this long without "
                                  "a trust violation (hysteresis; a third of the DFC's 0.29 s "
                                  "time constant)")
+    handover_s: float = _f(0.1, lo=0.0, hi=10.0,
+                           doc="[s] the hand-back ramp: once trusted, the residual's weight "
+                               "w rises from 0 to 1 in this time (the applied residual is "
+                               "w r*, its hand-over step at most rho dt / handover_s per "
+                               "period: 0.03 mm, ~0.05 N at the 1.6 N/mm one-step slope, "
+                               "the F/T noise); 0 = at once")
+    error_factor: float = _f(1.0, lo=0.0, hi=1e6,
+                             doc="model_error: the model is untrusted while the EWMA of its "
+                                 "realised one-step error |f(k) - f_hat(k | k-1)| (the "
+                                 "prediction made for the command applied) exceeds this x "
+                                 "the 99.9 % quantile of its one-step error on its "
+                                 "validation split (model.json envelope); 0 = off")
+    error_window_s: float = _f(0.02, lo=0.001, hi=10.0,
+                               doc="[s] time constant of the realised error's EWMA")
+    error_reenter: float = _f(0.5, lo=0.0, hi=1.0,
+                              doc="hysteresis of model_error: once above its limit, the "
+                                  "realised error must fall below this x the limit")
     chatter_response: str = _f("detect", choices=("fallback", "detect", "off"),
                                doc="on a detected limit cycle of the residual: 'detect' = "
                                    "report only (default: the paper's method unchanged; the "
@@ -477,7 +557,7 @@ class EpisodeConfig:
                                   doc="duration of a static-waypoint episode")
     force_mean_n: float = _f(12.0, lo=0.0, hi=60.0, lo_open=True)
     force_amp_n: float = _f(4.0, lo=0.0, hi=60.0)
-    force_freq_hz: float = _f(0.2, lo=0.0, hi=50.0)
+    force_freq_hz: float = _f(0.2, lo=0.0, hi=250.0)
     force_phase_rad: float = _f(0.0, lo=-10.0, hi=10.0)
     seed: int = _f(0, lo=0)
     exploration_m: float = _f(0.0, lo=0.0, hi=0.02,
@@ -499,6 +579,7 @@ class VaicamConfig:
     dfc: DFCConfig = field(default_factory=DFCConfig)
     dfc_tuned: DFCTunedConfig = field(default_factory=DFCTunedConfig)
     dfc_adaptive: DFCAdaptiveConfig = field(default_factory=DFCAdaptiveConfig)
+    dfc_tuned_fci: DFCTunedFciConfig = field(default_factory=DFCTunedFciConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     optimizer_plus: OptimizerPlusConfig = field(default_factory=OptimizerPlusConfig)

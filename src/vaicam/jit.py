@@ -67,6 +67,7 @@ LAW_MODULES = (
     "vaicam.control.optimizer",
     "vaicam.control.hybrid",
     "vaicam.ma.forward",
+    "vaicam.plant.fci",
     "vaicam.plant.sensor",
     "vaicam.rollout.log",
     "vaicam.rollout.loop",

@@ -15,6 +15,9 @@ Action
     ``[r]``, the z residual [m] in ``[-rho, rho]`` (``cfg.optimizer.rho_m``, 3 mm)
     added to the DFC output: ``z_cmd = x_f + r`` (what Algorithm 1's optimizer
     chooses in VAICAM). Use ``gymnasium.wrappers.RescaleAction`` for [-1, 1].
+    The safety supervisor stays on (``cfg.safety.supervisor``): it hands the
+    residual in over ``handover_s`` after contact (``w r``, w rising from 0 to 1,
+    during the settle phase) and drops it to the DFC where it rejects it.
 Observation
     ``(z, zdot, v, f_z, f_ref, x_f)``: the DMA state (tip height [m], vertical
     velocity [m/s], tangential speed [m/s], measured normal force [N]), the force
@@ -202,6 +205,7 @@ class ForceTrackingEnv(gym.Env):
         self.z0 = z0
         self._n_max = n_steps_upper_bound(cfg, self.pos_ref, dt)
         self._noise = plant.noise_block(self._n_max)
+        self._lost = plant.lost_block(self._n_max)     # the fci plant's lost cycles
         self._pos_xy[:] = (x0, y0)
         self._vel_xy[:] = 0.0
         self._f_hold = self.f_ref_fn(0.0)
@@ -260,7 +264,9 @@ class ForceTrackingEnv(gym.Env):
                              minv_jac_t=st.minv_jac_t)
         if cmd.stopped is not None and self.status == "running":
             self.status = f"{cmd.stopped}_stop"  # force_limit / workspace / sensor_fault
-        self.plant.actuate(cmd.tau_nm)
+        self.plant.actuate(cmd.tau_nm, self._lost[self._k])
+        if self.plant.aborted and self.status == "completed":
+            self.status = "communication_constraints_violation"
         if self._log is not None:
             self._log.record(self._k, self._t, self.plant, true_tangential_speed(st), self._f_ref,
                              self.ctrl.cycle, self._phase, cmd.tau_nm)
@@ -268,6 +274,8 @@ class ForceTrackingEnv(gym.Env):
 
     def _advance(self) -> str | None:
         self._k += 1
+        if self.plant.aborted:            # the robot stopped itself (fci): the episode ends
+            return "stop"
         end = self._sense()
         if end is None and self._phase == STOP:
             return "stop"

@@ -1,7 +1,8 @@
 """The fault campaign (``vaicam faults``): every fault x controller x seed x model seed, on one line.
 
-Every fault of :data:`CAMPAIGN` (plus a fault-free baseline) x {dfc, oracle,
-vaicam} x seeds, in parallel (:func:`vaicam.runner.run_tasks`), on one line
+Every fault of :data:`CAMPAIGN` (plus a fault-free baseline) x {dfc, oracle_safe,
+vaicam_safe} (the supervised ORACLE and VAICAM; the paper's unsupervised ``oracle`` and
+``vaicam`` may be asked for) x seeds, in parallel (:func:`vaicam.runner.run_tasks`), on one line
 (0.2 m/s, sinusoidal force 12 +- 3 N at 0.5 Hz), writing ``faults.json`` and
 ``faults.md``. Model faults on the DFC are run too (it has no model: they must
 change nothing) and marked not applicable. The faults themselves (grammar,
@@ -47,7 +48,9 @@ CAMPAIGN: tuple[str, ...] = (
     "ood_speed:speed=1.0", "surface_drop:drop=0.005",
     "stiffness:scale=0.5", "stiffness:scale=2",
 )
-CONTROLLERS = ("dfc", "oracle", "vaicam")
+CONTROLLERS = ("dfc", "oracle_safe", "vaicam_safe")
+#: What ``--controllers`` may name: the default ones and the paper's unsupervised forms.
+ALLOWED = (*CONTROLLERS, "oracle", "vaicam")
 #: The campaign's line per profile: (speed m/s, length m).
 CAMPAIGN_LINES = {"quick": (0.2, 0.6), "paper": (0.2, 1.2)}
 #: Chatter responses the campaign may run with (``safety.supervisor.chatter_response``).
@@ -171,9 +174,9 @@ def _validate(profile, seeds, model_seeds, controllers, faults, chatter_response
     for name, v in (("--seeds", seeds), ("--model-seeds", model_seeds)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ConfigError(f"{name} must be an integer >= 1, got {v!r}")
-    bad = [c for c in controllers if c not in CONTROLLERS]
+    bad = [c for c in controllers if c not in ALLOWED]
     if bad:
-        raise ConfigError(f"unknown controller {bad[0]!r}; valid: {', '.join(CONTROLLERS)}")
+        raise ConfigError(f"unknown controller {bad[0]!r}; valid: {', '.join(ALLOWED)}")
     if chatter_response not in CHATTER_RESPONSES:
         raise ConfigError(f"chatter response must be one of {', '.join(CHATTER_RESPONSES)}, "
                           f"got {chatter_response!r}")
@@ -189,7 +192,8 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
                  workers: int | None = None, faults: Sequence[str] | None = None,
                  controllers: Sequence[str] = CONTROLLERS, progress: bool = True,
                  epochs: int | None = None, cfg=None, model_seeds: int = 1,
-                 chatter_response: str = "fallback") -> dict[str, Any]:
+                 chatter_response: str = "fallback",
+                 models_from: str | Path | None = None) -> dict[str, Any]:
     """Run the fault campaign and write ``OUT/faults.json`` and ``OUT/faults.md``.
 
     Args:
@@ -199,13 +203,16 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
         sma, dma: model folders; missing ones are trained (quick data) into OUT/models.
         workers: parallel episodes (None = all cores).
         faults: spec strings to run (default :data:`CAMPAIGN`); ``none`` = baseline.
-        controllers: subset of dfc, oracle, vaicam.
+        controllers: subset of dfc, oracle_safe, vaicam_safe, oracle, vaicam.
         epochs: training epochs of missing models (default 10 quick / cfg's otherwise).
         cfg: base configuration of every case and of models trained here (default:
             the paper's).
         model_seeds: training seeds of the learned controllers' models (trained here;
             with ``sma``/``dma`` given it must be 1).
         chatter_response: ``safety.supervisor.chatter_response`` of every case.
+        models_from: a ``vaicam reproduce`` run whose models to use (``models/sma``,
+            ``models/dma`` and, for ``model_seeds`` > 1, ``models/<layout>-train<k>`` as
+            ``reproduce --model-seeds`` writes them) instead of training quick ones.
     """
     from vaicam.config import override, to_dict
     from vaicam.io import atomic_write_json, atomic_write_text, output_folder
@@ -214,17 +221,20 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
     specs = _validate(profile, seeds, model_seeds, controllers, faults, chatter_response)
     if model_seeds > 1 and (sma is not None or dma is not None):
         raise ConfigError("--model-seeds > 1 trains one model per seed: leave out --sma/--dma")
+    if models_from is not None and (sma is not None or dma is not None):
+        raise ConfigError("give --models-from or --sma/--dma, not both")
     from vaicam.ma.checkpoint import load_checkpoint
 
     for layout, d in (("sma", sma), ("dma", dma)):
         if d is not None:
             load_checkpoint(d, expected_layout=layout)     # before the folder exists
+    run_models = _run_models(models_from, model_seeds) if models_from is not None else None
     base = override(cfg or default_config(), "safety",
                     supervisor={"chatter_response": chatter_response})
     with output_folder(out) as out:
         t0 = time.perf_counter()
         model_of = _campaign_models(out, controllers, profile, cfg, sma, dma, workers,
-                                    progress, epochs, model_seeds)
+                                    progress, epochs, model_seeds, run_models)
         tasks = [(spec, ctrl, seed, to_dict(_episode_cfg(profile, ctrl, seed, base)),
                   str(mdir) if mdir else "", k)
                  for spec in specs for ctrl in controllers for seed in range(seeds)
@@ -244,11 +254,32 @@ def run_campaign(out: str | Path, *, seeds: int = 1, profile: str = "quick",
     return result
 
 
+def _run_models(run: str | Path, model_seeds: int) -> dict[str, list[Path]]:
+    """The models of a ``vaicam reproduce`` run, one per training seed (checked to load)."""
+    from vaicam.experiments.models import model_folder
+    from vaicam.ma.checkpoint import load_checkpoint
+
+    out = {}
+    for layout in ("sma", "dma"):
+        out[layout] = [model_folder(Path(run), layout, k) for k in range(model_seeds)]
+        for d in out[layout]:
+            if not (d / "model.json").is_file():
+                raise ConfigError(f"--models-from {run}: no model {d} (run 'vaicam reproduce "
+                                  f"--model-seeds {model_seeds}' there first)")
+            load_checkpoint(d, expected_layout=layout)
+    return out
+
+
 def _campaign_models(out: Path, controllers, profile, cfg, sma, dma, workers, progress,
-                     epochs, model_seeds) -> dict[str, list]:
+                     epochs, model_seeds, run_models=None) -> dict[str, list]:
     """Model folders per controller (the DFC: one empty entry)."""
     model_of: dict[str, list] = {"dfc": [None]}
     if not any(c != "dfc" for c in controllers):
+        return model_of
+    if run_models is not None:
+        for c in controllers:
+            if c != "dfc":
+                model_of[c] = run_models[layout_of(c)]
         return model_of
     from vaicam.experiments.models import ensure_seeded_models
 
@@ -259,7 +290,9 @@ def _campaign_models(out: Path, controllers, profile, cfg, sma, dma, workers, pr
     dirs = ensure_seeded_models(out, ("sma", "dma"), "quick", base, range(model_seeds),
                                 workers=workers, progress=progress, given=given,
                                 epochs=epochs)
-    model_of.update(oracle=dirs["sma"], vaicam=dirs["dma"])
+    for c in controllers:
+        if c != "dfc":
+            model_of[c] = dirs[layout_of(c)]
     return model_of
 
 
@@ -326,7 +359,34 @@ def campaign_markdown(result: dict[str, Any]) -> str:
         lines.append(_case_row(c, result["seeds"] > 1))
     if s["failed"]:
         lines += ["", "Not survived: " + "; ".join(s["failed"])]
+    lines += _rmse_beside_dfc(result)
     return "\n".join(lines) + "\n"
+
+
+def _rmse_beside_dfc(result: dict[str, Any]) -> list[str]:
+    """Per fault, each controller's RMSE against the true force (mean over the seeds and
+    model seeds) and its ratio to the DFC's under the same fault."""
+    ctrls = result["controllers"]
+    if "dfc" not in ctrls or len(ctrls) < 2:
+        return []
+    by: dict[tuple, list[float]] = {}
+    for c in result["cases"]:
+        if c.get("rmse_true_n") is not None:
+            by.setdefault((c["fault"], c["controller"]), []).append(c["rmse_true_n"])
+    mean = {k: sum(v) / len(v) for k, v in by.items()}
+    others = [c for c in ctrls if c != "dfc"]
+    lines = ["", "RMSE against the true contact force under each fault [N] (mean over the "
+             "seeds and model seeds), and each learned controller's ratio to the DFC:", "",
+             "| fault | dfc | " + " | ".join(f"{c} | {c} / dfc" for c in others) + " |",
+             "|---|---|" + "---|---|" * len(others)]
+    for spec in result["faults"]:
+        d = mean.get((spec, "dfc"))
+        cells = [fmt_value(d, 3)]
+        for c in others:
+            v = mean.get((spec, c))
+            cells += [fmt_value(v, 3), fmt_value(v / d if v is not None and d else None, 2)]
+        lines.append(f"| `{spec}` | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _case_row(c: dict[str, Any], show_seed: bool) -> str:

@@ -41,6 +41,8 @@ BUILTIN: Mapping[str, Style] = {
     "dfc_tuned": Style("#2ca02c", "-", "s"),        # green
     "oracle": Style("#ff7f0e", "-", "^"),           # orange
     "vaicam": Style("#1f77b4", "-", "o"),           # blue
+    "oracle_safe": Style("#fdae6b", "--", "^"),     # light orange, dashed
+    "vaicam_safe": Style("#6baed6", "--", "o"),     # light blue, dashed
     "vaicam_plus": Style("#17becf", "--", "v"),     # cyan
     "vaicam_p": Style("#bcbd22", "--", "<"),        # olive
     "vaicam_m": Style("#8c564b", "-", ">"),         # brown
@@ -63,6 +65,7 @@ _REPEAT_STYLES = ("-", "--", "-.", ":")
 #: The table names of the built-ins.
 LABELS: Mapping[str, str] = {
     "dfc": "DFC (paper)", "dfc_tuned": "DFC tuned", "oracle": "ORACLE", "vaicam": "VAICAM",
+    "oracle_safe": "ORACLE (supervised)", "vaicam_safe": "VAICAM (supervised)",
     "vaicam_plus": "VAICAM+", "vaicam_p": "VAICAM-P", "vaicam_m": "VAICAM-M",
     "vaicam_m_plus": "VAICAM-M+", "vaicam_m_tuned": "VAICAM-M tuned",
     "vaicam_m_plus_tuned": "VAICAM-M+ tuned", "dfc_adaptive": "DFC adaptive",

@@ -81,7 +81,7 @@ PAPER_CONTROL = MappingProxyType({
 #: Controllers of the paper, in table order.
 PAPER_CONTROLLERS = ("dfc", "oracle", "vaicam")
 #: Column order of the controllers of our tables; others follow in the order given.
-TABLE_ORDER = ("dfc", "dfc_tuned", "oracle", "vaicam")
+TABLE_ORDER = ("dfc", "dfc_tuned", "oracle", "vaicam", "oracle_safe", "vaicam_safe")
 #: The controller η is taken against when none is named (if it was run).
 ETA_REFERENCE = "vaicam"
 #: ``data_variant`` of results whose controllers use no learned model.
@@ -356,6 +356,21 @@ def variant_line(data_variant: str | None) -> str:
     return f"Training-data variant: `{data_variant}`{what}."
 
 
+#: What each plant profile is, in a table caption (``plant.hardware``).
+PLANT_NOTES = {"ideal": "the paper's idealised plant: torque in the period it is computed, "
+                        "the F/T reading one sample old, unfiltered, no command lost",
+               "fci": "a Panda through libfranka's FCI with a Bota F/T sensor: the torque "
+                      "one tick later through a 100 Hz filter, ~2 % lost cycles, the F/T "
+                      "reading one period later than on ideal through the sensor's "
+                      "2-sample average (-3 dB at 250 Hz)"}
+
+
+def plant_line(hardware: str | None) -> str:
+    """The caption sentence naming the plant a table was measured on."""
+    hw = hardware or "ideal"
+    return f"Plant: `{hw}` ({PLANT_NOTES.get(hw, 'unknown profile')})."
+
+
 def ma_table_markdown(ma: Mapping[str, Any]) -> str:
     """Experiment I table (paper layout, the paper's figures beside ours): per speed the
     models' and persistence's next-force RMSE, η, and the one-step action slopes (the
@@ -408,7 +423,8 @@ def _ma_caption(ma: Mapping[str, Any], caveat: bool = True) -> str:
             f"approximators across trajectories: {n_phrase(ma.get('n_traj'))}. η = SMA / "
             "DMA; persistence = "
             "the trivial reference f(k+1) = f(k)." + slope + " "
-            + variant_line(ma.get("data_variant")) + "\n\n")
+            + variant_line(ma.get("data_variant")) + " "
+            + plant_line(ma.get("plant_hardware")) + "\n\n")
 
 
 def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
@@ -418,7 +434,8 @@ def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
                      slopes: Mapping[str, Sequence[Sequence[float]]] | None = None,
                      slope_info: Mapping[str, Any] | None = None,
                      data_variant: str | None = None,
-                     profile: str | None = None) -> dict[str, Any]:
+                     profile: str | None = None,
+                     plant_hardware: str = "ideal") -> dict[str, Any]:
     """Write the Experiment I outputs: ``table_ma.csv/.md``, the figure and ``ma.json``.
 
     Args:
@@ -433,6 +450,8 @@ def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
         data_variant: The models' training-data variant (the label every table carries).
         profile: The test set's profile (not ``paper``: the table carries the smoke-test
             caveat).
+        plant_hardware: The plant profile the lines ran on (``plant.hardware``; named in
+            the caption, kept in ``ma.json``).
 
     Returns:
         The ``ma.json`` dict: ``speeds_mps, rmse_sma_n, rmse_dma_n, std_sma_n,
@@ -448,7 +467,7 @@ def write_ma_outputs(out_dir: str | Path, speeds: Sequence[float],
     ma = {"speeds_mps": speeds, "rmse_sma_n": sma, "rmse_dma_n": dma, "std_sma_n": sma_std,
           "std_dma_n": dma_std, "eta": [_ratio(s, d) for s, d in zip(sma, dma, strict=True)],
           "n_traj": {"sma": n_sma, "dma": n_dma}, "data_variant": data_variant,
-          "profile": profile}
+          "profile": profile, "plant_hardware": plant_hardware}
     if persistence_per_traj is not None:
         pers, pers_std, _ = _stats("persistence", speeds, persistence_per_traj)
         ma.update(rmse_persistence_n=pers, std_persistence_n=pers_std)
@@ -594,7 +613,10 @@ def _count_cells(control: Mapping[str, Any], ctrls: Sequence[str], i: int) -> li
 def control_table_markdown(control: Mapping[str, Any]) -> str:
     """Experiment II table (paper layout, the paper's figures beside ours): the controllers
     that were run; η of each against the reference; per row the episodes in each mean and
-    those that ended early or lost contact; the paper's columns of the controllers run."""
+    those that ended early or lost contact; the paper's columns of the controllers run. On
+    the ``fci`` plant the true-force RMSE leads (:func:`_true_first_table`)."""
+    if control.get("plant_hardware") == "fci" and control.get("rmse_true_n"):
+        return _true_first_table(control)
     ctrls = _controller_order(list(control["rmse_n"]))
     labels = control.get("labels")
     etas = _eta_columns(control)
@@ -620,6 +642,28 @@ def control_table_markdown(control: Mapping[str, Any]) -> str:
     return _md_table(header, rows) + _true_force_table(control, ctrls)
 
 
+def _true_first_table(control: Mapping[str, Any]) -> str:
+    """The ``fci`` plant's Experiment II table: per controller the RMSE against the true
+    contact force, then the measured one (mean over the cell's trajectories), η on the
+    true force, the cell counts (the paper's Gazebo figures are left out: another plant)."""
+    ctrls = _controller_order(list(control["rmse_n"]))
+    true = control["rmse_true_n"]
+    v_true = true.get("vaicam")
+    etas = [c for c in ("dfc", "dfc_tuned", "oracle") if c in true and v_true is not None]
+    header = ["Velocity [m/s]", *(f"{_label(c)} true / measured [N]" for c in ctrls),
+              *(f"η {_label(c)} (true)" for c in etas)]
+    if control.get("counts"):
+        header += ["n per cell", "ended early / lost contact"]
+    rows = []
+    for i, v in enumerate(control["speeds_mps"]):
+        cells = [_fmt(v)] + [f"{_fmt(true.get(c, [None] * (i + 1))[i])} / "
+                             f"{_fmt(control['rmse_n'][c][i])}" for c in ctrls]
+        cells += [_fmt(_ratio(true[c][i], v_true[i])) for c in etas]
+        cells += _count_cells(control, ctrls, i)
+        rows.append(cells)
+    return _md_table(header, rows)
+
+
 def _true_force_table(control: Mapping[str, Any], ctrls: Sequence[str]) -> str:
     """What the robot felt: the RMSE against the true contact force (``rmse_true_n``).
 
@@ -640,6 +684,20 @@ def _true_force_table(control: Mapping[str, Any], ctrls: Sequence[str]) -> str:
             f"periods: {note}):\n\n" + _md_table(header, rows))
 
 
+def supervision_part(control: Mapping[str, Any]) -> str:
+    """The supervised controllers of Experiment II: the acceptance ratio against their
+    fallback DFC, the fallback share and the per-check counts per speed (empty when no
+    supervised controller ran)."""
+    from vaicam.experiments.supervision import supervision_markdown
+
+    if not control.get("acceptance"):
+        return ""
+    return supervision_markdown(control["speeds_mps"], control["acceptance"],
+                                control.get("faults_detected", {}),
+                                control.get("fallback_fraction_per_speed", {}),
+                                {c: _label(c, control.get("labels")) for c in control["rmse_n"]})
+
+
 def control_caption(control: Mapping[str, Any], caveat: bool = True) -> str:
     """What the Experiment II table shows, in words (both DFCs, η and its reference, the
     rule, the variant); ``caveat``: the smoke-test warning of a test set that is not the
@@ -655,6 +713,10 @@ def control_caption(control: Mapping[str, Any], caveat: bool = True) -> str:
     if "dfc_tuned" in names:
         bits.append("DFC tuned = the same PI law with gains from `vaicam tune-dfc` on the "
                     "DMA training plans (never a test line)")
+    if any(c in names for c in ("oracle_safe", "vaicam_safe")):
+        bits.append("ORACLE and VAICAM = the paper's controllers as the paper runs them, "
+                    "without a supervisor; (supervised) = the same with vaicam's safety "
+                    "supervisor (`oracle_safe`, `vaicam_safe`)")
     ref = _eta_reference_of(control)
     if ref is not None and _eta_table(control):
         r = _label(ref, labels)
@@ -667,7 +729,11 @@ def control_caption(control: Mapping[str, Any], caveat: bool = True) -> str:
         head = profile_caveat(control["profile"], None, control) + "\n"
     return (head + "Average force-tracking RMSE across trajectories: "
             f"{n_phrase(control.get('n_traj'))}. " + "".join(f"{b}. " for b in bits)
-            + EARLY_RULE + " " + variant_line(control.get("data_variant")) + "\n\n")
+            + EARLY_RULE + " " + variant_line(control.get("data_variant")) + " "
+            + plant_line(control.get("plant_hardware"))
+            + (" Each cell: RMSE against the true contact force / against the reading "
+               "the controller used (delayed and filtered on this plant); η on the true "
+               "force." if control.get("plant_hardware") == "fci" else "") + "\n\n")
 
 
 def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
@@ -677,7 +743,10 @@ def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
                           data_variant: str | None = None,
                           eta_reference: str | None = None,
                           profile: str | None = None,
-                          labels: Mapping[str, str] | None = None) -> dict[str, Any]:
+                          labels: Mapping[str, str] | None = None,
+                          plant_hardware: str = "ideal",
+                          rmse_true_n: Mapping[str, Sequence[float | None]] | None = None,
+                          ) -> dict[str, Any]:
     """Write the Experiment II outputs: ``table_control.csv/.md``, figures, ``control.json``.
 
     Args:
@@ -700,6 +769,9 @@ def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
             caveat).
         labels: Names of the controllers in tables and figures (default: the built-ins'
             and each plug-in's own label).
+        plant_hardware: The plant profile (``plant.hardware``): named in the caption; on
+            ``fci`` the table leads with ``rmse_true_n`` (per controller, per speed: the
+            mean RMSE against the true contact force).
 
     Returns:
         The ``control.json`` dict: ``speeds_mps``, ``rmse_n`` and ``std_n``
@@ -734,7 +806,10 @@ def write_control_outputs(out_dir: str | Path, speeds: Sequence[float],
         if "dfc_tuned" in rmse:
             control["eta_dfc_tuned"] = eta("dfc_tuned")
     control.update({"n_traj": {c: stats[c][2] for c in ctrls}, "data_variant": data_variant,
-                    "profile": profile, "labels": labels_of(ctrls, labels)})
+                    "profile": profile, "labels": labels_of(ctrls, labels),
+                    "plant_hardware": plant_hardware})
+    if rmse_true_n is not None:
+        control["rmse_true_n"] = {c: list(rmse_true_n[c]) for c in ctrls if c in rmse_true_n}
     if counts is not None:
         control["counts"] = {c: {k: list(v) for k, v in counts[c].items()} for c in ctrls
                              if c in counts}
@@ -1078,7 +1153,9 @@ def _control_part(out: Path, control: Mapping[str, Any] | None, figures: bool = 
     if control is None:
         return "Not run.\n"
     trace_fig = f"fig_force_tracking_{TRACE_SPEED_MPS:.2f}.png"
+    sup = supervision_part(control)
     return (control_caption(control, caveat=False) + control_table_markdown(control) + "\n"
+            + (sup + "\n" if sup else "")
             + (_figure_links(out, [("fig_control_rmse_vs_speed.png", "control RMSE vs speed"),
                                    (trace_fig, "force tracking at 0.20 m/s")])
                + figure_notes(out, control) if figures else ""))
@@ -1097,7 +1174,8 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
                  config: Mapping[str, Any], extra_sections: Sequence[str] | None = None,
                  variants: Mapping[str, Mapping[str, Any]] | None = None,
                  data_variant: str | None = None,
-                 provenance: Mapping[str, Any] | None = None) -> None:
+                 provenance: Mapping[str, Any] | None = None,
+                 argmin: Mapping[str, Any] | None = None) -> None:
     """Write ``report.md`` and ``results.json`` for a finished run.
 
     Args:
@@ -1113,6 +1191,8 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
         data_variant: The main run's training-data variant.
         provenance: :func:`vaicam.provenance.collect` of the run (None: collected now,
             without a start time).
+        argmin: the run's ``vaicam bench --argmin`` result (``argmin.json``) when it was
+            measured on the run's models (the differences section quotes it).
     """
     from vaicam.experiments.report_text import (
         differences_section,
@@ -1138,7 +1218,7 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
     if caveat:
         parts.append(caveat)
     parts += [headline_section(ma, control, config),
-             differences_section(config, control, variant)]
+             differences_section(config, control, variant, argmin)]
     parts.append("## Experiment I: model approximators (the paper's "
                  f"{PAPER_NAMES['table_ma']} and {PAPER_NAMES['fig_ma']})\n")
     parts.append(_ma_part(out, ma))
@@ -1164,7 +1244,9 @@ def write_report(out_dir: str | Path, profile: str, ma: Mapping[str, Any] | None
                  "(config.json)</summary>\n\n```json\n" + config_json + "\n```\n\n</details>\n")
     atomic_write_text(out / "report.md", "\n".join(parts))
     atomic_write_json(out / "results.json",
-                      {"profile": profile, "data_variant": variant, "ma": ma,
+                      {"profile": profile, "data_variant": variant,
+                       "plant_hardware": (config.get("plant") or {}).get("hardware", "ideal"),
+                       "ma": ma,
                        "control": control, "variants": dict(variants or {}),
                        "timing_s": {k: float(v) for k, v in timing_s.items()},
                        "provenance": prov})
