@@ -50,6 +50,7 @@ UNCOMPILED = sorted({*(f"{n}/nominal" for n in CONTROLLERS),
                      "oracle/setpoint_beta", f"{FAULTED}/chatter_fallback", "plugin/nominal",
                      "vaicam/fci", "dfc/fci_abort", "dfc/wavy",
                      "dfc_adaptive/ramp", "dfc_adaptive/adaptive_guard",
+                     "dfc_adaptive/wavy_surface",
                      "vaicam_m_plus/markov_lookahead"})
 
 
@@ -102,6 +103,8 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
     assert compiled["dfc/exploration"]["columns"] != compiled["dfc/nominal"]["columns"]
     assert compiled["dfc_adaptive/nominal"]["columns"] != compiled["dfc_tuned/nominal"]["columns"]
     assert compiled["vaicam_m_adaptive/nominal"]["columns"] != \
+        compiled["dfc_adaptive/nominal"]["columns"]
+    assert compiled["dfc_adaptive/wavy_surface"]["columns"] != \
         compiled["dfc_adaptive/nominal"]["columns"]
     assert compiled[f"{FAULTED}/fault:nan_model"]["metrics"]["fallback_steps"] > 0
     assert compiled[f"{FAULTED}/chatter_fallback"]["metrics"]["chatter_fallback_steps"] > 0

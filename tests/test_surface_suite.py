@@ -96,3 +96,23 @@ def test_the_profile_samples_the_patchwork_mu_and_the_height():
     assert compile_surface(get_surface("default"), 0.2).height_at(0.3) == 0.0
     with pytest.raises(ConfigError):
         HeightProfile(amp_m=0.01)
+
+
+def test_the_plant_moves_the_table_under_the_tip_on_a_wavy_surface():
+    w = get_surface("wavy_0")
+    plant = Plant(PlantConfig(surface="wavy_0"))
+    assert plant.y_varies
+    z0 = plant._table_z0
+    for y in (-0.4, 0.0, 0.35):
+        plant.table_at(y)
+        got = float(plant.model.geom_pos[plant.table_geom][2]) - z0
+        assert got == pytest.approx(w.height.height_at(y), abs=1e-6)
+    # on top of plant.table_waviness_* (issue 21): the two heights add
+    both = Plant(PlantConfig(surface="wavy_0", table_waviness_amp_m=0.001,
+                             table_waviness_wavelength_m=0.5))
+    both.table_at(0.1)
+    got = float(both.model.geom_pos[both.table_geom][2]) - both._table_z0
+    want = w.height.height_at(0.1) + 0.001 * math.sin(2 * math.pi * 0.1 / 0.5)
+    assert got == pytest.approx(want, abs=1e-6)
+    flat = Plant(PlantConfig())
+    assert not flat.y_varies

@@ -67,6 +67,7 @@ FEATURES = {
     # issue 23: the suite's families, the adaptive DFC's optional parts
     "ramp": ("dfc_adaptive", {"plant": {"surface": "ramp_1"}}),
     "patch": ("vaicam_m_adaptive", {"plant": {"surface": "patch_0"}}),
+    "wavy_surface": ("dfc_adaptive", {"plant": {"surface": "wavy_0"}}),
     "markov_lookahead": ("vaicam_m_plus", {"optimizer_plus": {"lookahead_steps": 3}}),
     "adaptive_guard": ("dfc_adaptive", {"plant": {"surface": "soft"},
                                         "dfc_adaptive": {"guard_n": 0.5, "rate_limit_mps": 0.02,

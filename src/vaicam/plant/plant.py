@@ -13,7 +13,8 @@ sensor's filter and latency (:func:`vaicam.plant.sensor.sense`) and the FCI's co
 path (:mod:`vaicam.plant.fci`: the torque acts one tick later, through libfranka's
 low-pass; seeded lost cycles, the abort after too many in a row). Optional on any
 profile: a wavy table (``plant.table_waviness_*``), its height moved under the tip
-before every ``mj_step1`` like a varying stiffness.
+before every ``mj_step1`` like a varying stiffness; a surface whose top is not flat
+(the suite's ``wavy`` family, :mod:`vaicam.surfaces`) adds its height profile to it.
 
 Surfaces (``plant.surface``, :mod:`vaicam.surfaces`): the table is one
 geom. For a surface with explicit stiffness, its solref is rewritten before
@@ -169,7 +170,7 @@ class Plant:
                                                                * cfg.fci_torque_cutoff_hz)))
             fp[FCI_P.delay] = float(cfg.fci_command_delay_periods)
             fp[FCI_P.abort_n] = float(cfg.fci_lost_cycles_abort)
-        self._wavy = cfg.table_waviness_amp_m > 0.0
+        self._wavy = cfg.table_waviness_amp_m > 0.0 or self._h_varies
         self._wave = (cfg.table_waviness_amp_m, 2.0 * math.pi / cfg.table_waviness_wavelength_m)
         self._table_z0 = float(self.model.geom_pos[self.table_geom][2])
         #: The table's state depends on the tip's y (stiffness profile or waviness).
@@ -178,9 +179,13 @@ class Plant:
             self._set_height(0.0)
 
     def _set_height(self, y_m: float) -> None:
-        """Move the table to its height at ``y_m`` (wavy table; hot path)."""
+        """Move the table to its height at ``y_m`` (wavy table, a surface's height
+        profile, or both; hot path)."""
         amp, k = self._wave
-        self.model.geom_pos[self.table_geom][2] = self._table_z0 + amp * math.sin(k * y_m)
+        z = self._table_z0 + amp * math.sin(k * y_m)
+        if self._h_varies:
+            z += self.surface_profile.height_at(y_m)
+        self.model.geom_pos[self.table_geom][2] = z
 
     def table_at(self, y_m: float) -> None:
         """The table's stiffness and height at the tip's ``y_m`` (before ``mj_step1``)."""
@@ -226,11 +231,9 @@ class Plant:
             raise ConfigError(f"plant.surface {cfg.surface!r} needs plant.contact_model "
                               "'regularized_coulomb' (the native model supports only 'default')")
         prof = self.surface_profile = compile_surface(self.surface, cfg.friction_mu)
-        if prof.height_varies:
-            # The table's height under the tip comes with the plant's table height of
-            # issue 21 (plant.table_waviness_*), which this branch builds on after merging.
-            raise ConfigError(f"plant.surface {cfg.surface!r}: a table top that is not flat "
-                              "is not realised by this plant yet")
+        # A table top that is not flat (the suite's wavy family): its height is set
+        # under the tip like the table waviness of plant.table_waviness_* (_set_height).
+        self._h_varies = prof.height_varies
         # Friction: the default keeps cfg.friction_mu itself (bit-identical path).
         self._mu = cfg.friction_mu if self.surface.name == "default" else prof.mu_constant
         self._mu_varies = prof.mu_varies
