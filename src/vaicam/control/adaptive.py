@@ -206,6 +206,76 @@ def ada_schedule(p, s):
     s[ADA_S.kp] = p[ADA_P.kp_keq] / keq
 
 
+@law(inline=True)
+def _rls_update(p, s, x1, x2, y):
+    """The RLS update of ``(k, b)`` and its covariance on one regressor ``(x1, x2)`` and
+    force difference ``y`` (bounded steps, the covariance's floor and cap, the clamps)."""
+    lam = p[ADA_P.lam]
+    P11 = s[ADA_S.P11]
+    P12 = s[ADA_S.P12]
+    P22 = s[ADA_S.P22]
+    q1 = P11 * x1 + P12 * x2           # P x
+    q2 = P12 * x1 + P22 * x2
+    den = lam + x1 * q1 + x2 * q2
+    if den > 0.0:
+        e = y - x1 * s[ADA_S.k_hat] - x2 * s[ADA_S.b_hat]
+        k0 = s[ADA_S.k_hat]
+        b0 = s[ADA_S.b_hat]
+        k = k0 + q1 / den * e
+        b = b0 + q2 / den * e
+        # bounded steps: at most a factor ``step`` per update (a transition that
+        # the model does not describe - the stiffness changing under the tip -
+        # moves the estimate gradually, not in one jump)
+        st = p[ADA_P.step]
+        if k > k0 * st:
+            k = k0 * st
+        elif k < k0 / st:
+            k = k0 / st
+        if b > b0 * st:
+            b = b0 * st
+        elif b < b0 / st:
+            b = b0 / st
+        P11 = (P11 - q1 * q1 / den) / lam
+        P12 = (P12 - q1 * q2 / den) / lam
+        P22 = (P22 - q2 * q2 / den) / lam
+        # a floor and a cap, each a relative uncertainty of the estimate (the
+        # floor keeps it alert, like a random walk of the parameters; the cap keeps
+        # a direction without excitation from winding up under the forgetting)
+        for_k = k if k > p[ADA_P.k_min] else p[ADA_P.k_min]
+        for_b = b if b > p[ADA_P.b_min] else p[ADA_P.b_min]
+        lo = p[ADA_P.p_floor] * for_k / p[ADA_P.noise]
+        hi = p[ADA_P.p_cap] * for_k / p[ADA_P.noise]
+        if P11 < lo * lo:
+            P11 = lo * lo
+        elif P11 > hi * hi:
+            P11 = hi * hi
+        lo = p[ADA_P.p_floor] * for_b / p[ADA_P.noise]
+        hi = p[ADA_P.p_cap] * for_b / p[ADA_P.noise]
+        if P22 < lo * lo:
+            P22 = lo * lo
+        elif P22 > hi * hi:
+            P22 = hi * hi
+        lim = math.sqrt(P11 * P22)
+        if P12 > lim:
+            P12 = lim
+        elif P12 < -lim:
+            P12 = -lim
+        if k < p[ADA_P.k_min]:
+            k = p[ADA_P.k_min]
+        elif k > p[ADA_P.k_max]:
+            k = p[ADA_P.k_max]
+        if b < p[ADA_P.b_min]:
+            b = p[ADA_P.b_min]
+        elif b > p[ADA_P.b_max]:
+            b = p[ADA_P.b_max]
+        s[ADA_S.k_hat] = k
+        s[ADA_S.b_hat] = b
+        s[ADA_S.P11] = P11
+        s[ADA_S.P12] = P12
+        s[ADA_S.P22] = P22
+        s[ADA_S.updates] += 1.0
+
+
 @law
 def ada_estimate(p, s, z, zd, f):
     """One RLS step for ``(k, b)`` on the ring of heights, velocities and forces (see the
@@ -228,70 +298,7 @@ def ada_estimate(p, s, z, zd, f):
         if (abs(x1) >= p[ADA_P.dz_min]
                 and (abs(y) >= p[ADA_P.df_min] or abs(x1) >= p[ADA_P.dz_big])
                 and f >= p[ADA_P.f_min] and f_old >= p[ADA_P.f_min]):
-            lam = p[ADA_P.lam]
-            P11 = s[ADA_S.P11]
-            P12 = s[ADA_S.P12]
-            P22 = s[ADA_S.P22]
-            q1 = P11 * x1 + P12 * x2           # P x
-            q2 = P12 * x1 + P22 * x2
-            den = lam + x1 * q1 + x2 * q2
-            if den > 0.0:
-                e = y - x1 * s[ADA_S.k_hat] - x2 * s[ADA_S.b_hat]
-                k0 = s[ADA_S.k_hat]
-                b0 = s[ADA_S.b_hat]
-                k = k0 + q1 / den * e
-                b = b0 + q2 / den * e
-                # bounded steps: at most a factor ``step`` per update (a transition that
-                # the model does not describe - the stiffness changing under the tip -
-                # moves the estimate gradually, not in one jump)
-                st = p[ADA_P.step]
-                if k > k0 * st:
-                    k = k0 * st
-                elif k < k0 / st:
-                    k = k0 / st
-                if b > b0 * st:
-                    b = b0 * st
-                elif b < b0 / st:
-                    b = b0 / st
-                P11 = (P11 - q1 * q1 / den) / lam
-                P12 = (P12 - q1 * q2 / den) / lam
-                P22 = (P22 - q2 * q2 / den) / lam
-                # a floor and a cap, each a relative uncertainty of the estimate (the
-                # floor keeps it alert, like a random walk of the parameters; the cap keeps
-                # a direction without excitation from winding up under the forgetting)
-                for_k = k if k > p[ADA_P.k_min] else p[ADA_P.k_min]
-                for_b = b if b > p[ADA_P.b_min] else p[ADA_P.b_min]
-                lo = p[ADA_P.p_floor] * for_k / p[ADA_P.noise]
-                hi = p[ADA_P.p_cap] * for_k / p[ADA_P.noise]
-                if P11 < lo * lo:
-                    P11 = lo * lo
-                elif P11 > hi * hi:
-                    P11 = hi * hi
-                lo = p[ADA_P.p_floor] * for_b / p[ADA_P.noise]
-                hi = p[ADA_P.p_cap] * for_b / p[ADA_P.noise]
-                if P22 < lo * lo:
-                    P22 = lo * lo
-                elif P22 > hi * hi:
-                    P22 = hi * hi
-                lim = math.sqrt(P11 * P22)
-                if P12 > lim:
-                    P12 = lim
-                elif P12 < -lim:
-                    P12 = -lim
-                if k < p[ADA_P.k_min]:
-                    k = p[ADA_P.k_min]
-                elif k > p[ADA_P.k_max]:
-                    k = p[ADA_P.k_max]
-                if b < p[ADA_P.b_min]:
-                    b = p[ADA_P.b_min]
-                elif b > p[ADA_P.b_max]:
-                    b = p[ADA_P.b_max]
-                s[ADA_S.k_hat] = k
-                s[ADA_S.b_hat] = b
-                s[ADA_S.P11] = P11
-                s[ADA_S.P12] = P12
-                s[ADA_S.P22] = P22
-                s[ADA_S.updates] += 1.0
+            _rls_update(p, s, x1, x2, y)
     s[ADA_S.zr + i] = z
     s[ADA_S.vr + i] = zd
     s[ADA_S.fr + i] = f

@@ -136,7 +136,6 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, *,
     """
     from vaicam.experiments.experiment_control import (
         check_controllers,
-        lockstep_groups,
         run_groups_longest_first,
         sim_seconds,
     )
@@ -162,17 +161,7 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, *,
     trace_surface = TRACE_SURFACE if TRACE_SURFACE in plans else next(iter(plans))
     traced = min(plans[trace_surface], key=lambda p: abs(p.params["speed_mps"] - TRACE_SPEED_MPS))
     trace_name, trace_speed = traced.name, float(traced.params["speed_mps"])
-    tasks, index = [], []
-    for ctrl in controllers:
-        mdir = str(mdirs[model_layout(ctrl)]) if model_layout(ctrl) else None
-        msha = sha256_file(Path(mdir) / "model.safetensors") if mdir else ""
-        for surface, sp in plans.items():
-            for grp in lockstep_groups(sp, EXT_GROUP):
-                caches = [str(out / "episodes" / file_stem(ctrl) / f"{p.name}.json")
-                          for p in grp]
-                want = [p.name == trace_name for p in grp]
-                tasks.append(([p.to_dict() for p in grp], cfg_d, ctrl, mdir, msha, caches, want))
-                index.extend((ctrl, surface, p) for p in grp)
+    tasks, index = _ext_tasks(controllers, mdirs, plans, cfg_d, out, trace_name)
     # The perfect model's and the model controllers' groups are the long ones: start them first.
     weight = {"perfect": 10.0, "dfc": 1.0, "dfc_tuned": 1.0, "hybrid": 1.0,
               **{c: 1.0 for c in controllers if is_plugin_name(c) and not model_layout(c)}}
@@ -192,9 +181,39 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, *,
                                                    progress, executor)
     trace = {r_ctrl: r["trace"] for (r_ctrl, _, _), r in zip(index, results, strict=True)
              if "trace" in r}
-    out.mkdir(parents=True, exist_ok=True)
+    _write_ext_outputs(out, ext, controllers, trace, trace_speed, trace_surface)
+    watch.write(out)               # out/provenance.json: code, libraries, machine, time
+    return ext
+
+
+def _ext_tasks(controllers, mdirs: dict[str, Path], plans: dict[str, list[EpisodePlan]],
+               cfg_d: dict[str, Any], out: Path, trace_name: str) -> tuple[list, list]:
+    """The lockstep tasks of Experiment III (one per controller, surface and group of
+    lines; the traced line records its trace) and the (controller, surface, plan) of
+    each of their episodes, in order."""
+    from vaicam.experiments.experiment_control import lockstep_groups
+
+    tasks, index = [], []
+    for ctrl in controllers:
+        mdir = str(mdirs[model_layout(ctrl)]) if model_layout(ctrl) else None
+        msha = sha256_file(Path(mdir) / "model.safetensors") if mdir else ""
+        for surface, sp in plans.items():
+            for grp in lockstep_groups(sp, EXT_GROUP):
+                caches = [str(out / "episodes" / file_stem(ctrl) / f"{p.name}.json")
+                          for p in grp]
+                want = [p.name == trace_name for p in grp]
+                tasks.append(([p.to_dict() for p in grp], cfg_d, ctrl, mdir, msha, caches, want))
+                index.extend((ctrl, surface, p) for p in grp)
+    return tasks, index
+
+
+def _write_ext_outputs(out: Path, ext: dict[str, Any], controllers, trace: dict[str, Any],
+                       trace_speed: float, trace_surface: str) -> None:
+    """Experiment III's figures, table and ``extensions.json`` (labels and overlaps added
+    to ``ext``)."""
     from vaicam.experiments.palette import labels_of
 
+    out.mkdir(parents=True, exist_ok=True)
     ext["labels"] = labels_of(list(controllers))
     ext["rmse_overlaps"] = plot_extensions(ext, out / "fig_extensions_rmse.png")
     if trace:
@@ -203,8 +222,6 @@ def run_experiment_extensions(profile: str, out_dir: str | Path, *,
                                            ext["labels"], trace_speed, trace_surface)
     atomic_write_text(out / "table_extensions.md", extensions_table_markdown(ext))
     atomic_write_json(out / "extensions.json", ext)
-    watch.write(out)               # out/provenance.json: code, libraries, machine, time
-    return ext
 
 
 def write_model_quality(out: Path, mdirs: dict[str, Path], profile: str, cfg: VaicamConfig,

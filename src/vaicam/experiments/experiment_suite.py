@@ -81,11 +81,10 @@ def run_experiment_suite(profile: str, out_dir: str | Path, *,
     config's otherwise)."""
     from vaicam.experiments.experiment_control import (
         check_controllers,
-        lockstep_groups,
         run_groups_longest_first,
         sim_seconds,
     )
-    from vaicam.experiments.experiment_ext import EXT_GROUP, EXT_SIZES, plan_extensions
+    from vaicam.experiments.experiment_ext import EXT_SIZES, plan_extensions
     from vaicam.experiments.models import ensure_seeded_models
     from vaicam.provenance import Stopwatch
     from vaicam.surfaces import SUITE, SUITE_TRAINING
@@ -111,20 +110,7 @@ def run_experiment_suite(profile: str, out_dir: str | Path, *,
     plans = plan_extensions(profile, seed, surfaces=tuple(surfaces), sizes=sizes)
     speeds = (sizes or EXT_SIZES[profile]).speeds
     cfg_d = to_dict(cfg)
-    tasks, index = [], []
-    for ctrl in controllers:
-        lay = layout_of(ctrl)
-        runs = ([(k, str(d)) for k, d in zip(model_seeds, mdirs[lay], strict=True)] if lay
-                else [(None, None)])
-        for k, mdir in runs:
-            msha = sha256_file(Path(mdir) / "model.safetensors") if mdir else ""
-            for surface, sp in plans.items():
-                for grp in lockstep_groups(sp, EXT_GROUP):
-                    caches = [str(out / "episodes" / file_stem(ctrl) / _seed_tag(k)
-                                  / f"{p.name}.json") for p in grp]
-                    tasks.append(([p.to_dict() for p in grp], cfg_d, ctrl, mdir, msha, caches,
-                                  [False] * len(grp)))
-                    index.extend((ctrl, k, surface, p) for p in grp)
+    tasks, index = _suite_tasks(controllers, model_seeds, mdirs, plans, cfg_d, out)
     weight = {"perfect": 10.0, "dfc": 1.0, "dfc_tuned": 1.0, "dfc_adaptive": 1.0, "hybrid": 1.0}
     results = run_groups_longest_first(
         tasks, lambda t: weight.get(t[2], 3.0) * sim_seconds(t[0]), "experiment III (suite)",
@@ -150,6 +136,30 @@ def run_experiment_suite(profile: str, out_dir: str | Path, *,
     atomic_write_json(out / "suite.json", suite)
     watch.write(out)               # out/provenance.json: code, libraries, machine, time
     return suite
+
+
+def _suite_tasks(controllers, model_seeds, mdirs, plans, cfg_d: dict[str, Any],
+                 out: Path) -> tuple[list, list]:
+    """The lockstep tasks of the suite (per controller, model seed, surface and group of
+    lines) and the (controller, seed, surface, plan) of each of their episodes, in order."""
+    from vaicam.experiments.experiment_control import lockstep_groups
+    from vaicam.experiments.experiment_ext import EXT_GROUP
+
+    tasks, index = [], []
+    for ctrl in controllers:
+        lay = layout_of(ctrl)
+        runs = ([(k, str(d)) for k, d in zip(model_seeds, mdirs[lay], strict=True)] if lay
+                else [(None, None)])
+        for k, mdir in runs:
+            msha = sha256_file(Path(mdir) / "model.safetensors") if mdir else ""
+            for surface, sp in plans.items():
+                for grp in lockstep_groups(sp, EXT_GROUP):
+                    caches = [str(out / "episodes" / file_stem(ctrl) / _seed_tag(k)
+                                  / f"{p.name}.json") for p in grp]
+                    tasks.append(([p.to_dict() for p in grp], cfg_d, ctrl, mdir, msha, caches,
+                                  [False] * len(grp)))
+                    index.extend((ctrl, k, surface, p) for p in grp)
+    return tasks, index
 
 
 # ------------------------------------------------------------------ summary
@@ -280,6 +290,7 @@ def write_suite_quality(out: Path, mdirs: dict[str, list[Path]], plans, profile:
                         executor) -> dict[str, Any]:
     """Every model on the DFC run of each surface's lines (one dataset per surface under
     ``OUT/data/lines/<surface>``): :func:`~vaicam.experiments.model_quality.model_quality`."""
+    from vaicam.errors import DatasetError
     from vaicam.experiments.model_quality import model_quality
 
     models = {f"{lay}@{k}": d for lay, dirs in mdirs.items() for k, d in enumerate(dirs)}
@@ -287,11 +298,27 @@ def write_suite_quality(out: Path, mdirs: dict[str, list[Path]], plans, profile:
     for surface, sp in plans.items():
         ds = collect_lines(sp, out / "data" / "lines" / surface, cfg, profile, seed, workers,
                            progress, executor)
-        per[surface] = model_quality(models, ds, workers=workers, progress=progress)
+        try:
+            per[surface] = model_quality(models, ds, workers=workers, progress=progress)
+        except DatasetError as e:
+            # the plant-slope probe's re-simulation disagrees with the dataset (seen on a
+            # height-varying table): the one-step RMSEs without the slopes, and why
+            per[surface] = _finite(model_quality(models, ds, slope_lines_per_speed=0,
+                                                 workers=workers, progress=progress))
+            per[surface]["slope_error"] = str(e)
     q = {"surfaces": per, "models": {k: str(v) for k, v in models.items()}}
     atomic_write_json(out / "model_quality_suite.json", q)
     atomic_write_text(out / "table_model_quality_suite.md", quality_suite_markdown(q))
     return q
+
+
+def _finite(x):
+    """``x`` with every non-finite float replaced by None (JSON)."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return None if isinstance(x, float) and not math.isfinite(x) else x
 
 
 def collect_lines(plans, out: Path, cfg: VaicamConfig, profile: str, seed: int, workers,
@@ -345,6 +372,11 @@ def quality_suite_markdown(q: dict[str, Any]) -> str:
             cells += [f"{np.mean(rr):.2f}" if rr else "–", f"{np.mean(sr):.2f}" if sr else "–"]
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
     lines.append("")
+    failed = [s for s, r in q["surfaces"].items() if r.get("slope_error")]
+    if failed:
+        lines += ["No slopes on " + ", ".join(f"`{s}`" for s in failed) + ": the plant-slope "
+                  "probe's re-simulation differed from the surface's DFC dataset (" +
+                  q["surfaces"][failed[0]]["slope_error"] + ").", ""]
     for s, r in q["surfaces"].items():
         lines.append(quality_table_markdown(r, title=f"Surface `{s}`"))
     return "\n".join(lines) + "\n"
