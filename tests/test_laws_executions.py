@@ -48,7 +48,10 @@ UNCOMPILED = sorted({*(f"{n}/nominal" for n in CONTROLLERS),
                      "vaicam/encoder", "vaicam/pad_mu", "dfc/critical_damping",
                      "vaicam_plus/lookahead", "perfect/horizon", "dfc/exploration",
                      "oracle/setpoint_beta", f"{FAULTED}/chatter_fallback", "plugin/nominal",
-                     "vaicam/fci", "dfc/fci_abort", "dfc/wavy"})
+                     "vaicam/fci", "dfc/fci_abort", "dfc/wavy",
+                     "dfc_adaptive/ramp", "dfc_adaptive/adaptive_guard",
+                     "dfc_adaptive/wavy_surface",
+                     "vaicam_m_plus/markov_lookahead"})
 
 
 def test_the_cases_cover_every_registry_row_and_fault_kind():
@@ -87,6 +90,8 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
     base = compiled["vaicam/nominal"]["columns"]
     safe = compiled[f"{FAULTED}/nominal"]["columns"]
     assert compiled["dfc/nominal"]["columns"] != base and safe != base
+    assert compiled["vaicam_m_plus/markov_lookahead"]["columns"] != \
+        compiled["vaicam_m_plus/nominal"]["columns"]
     for k in ("vaicam/encoder", "vaicam/pad_mu"):
         assert compiled[k]["columns"] != base, k
     assert compiled["vaicam_plus/lookahead"]["columns"] != compiled["vaicam_plus/nominal"][
@@ -96,6 +101,11 @@ def test_the_cases_are_distinct_where_the_behaviour_is(compiled):
     for k in (f"{FAULTED}/chatter_fallback", *(f"{FAULTED}/fault:{f}" for f in FAULT_KINDS)):
         assert compiled[k]["columns"] != safe, k
     assert compiled["dfc/exploration"]["columns"] != compiled["dfc/nominal"]["columns"]
+    assert compiled["dfc_adaptive/nominal"]["columns"] != compiled["dfc_tuned/nominal"]["columns"]
+    assert compiled["vaicam_m_adaptive/nominal"]["columns"] != \
+        compiled["dfc_adaptive/nominal"]["columns"]
+    assert compiled["dfc_adaptive/wavy_surface"]["columns"] != \
+        compiled["dfc_adaptive/nominal"]["columns"]
     assert compiled[f"{FAULTED}/fault:nan_model"]["metrics"]["fallback_steps"] > 0
     assert compiled[f"{FAULTED}/chatter_fallback"]["metrics"]["chatter_fallback_steps"] > 0
     assert compiled[f"{FAULTED}/nominal"]["metrics"]["faults_detected"].get("model_error")

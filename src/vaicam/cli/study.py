@@ -1,5 +1,5 @@
 """The study commands: ``experiment``, ``reproduce``, ``headline``, ``bench``, ``faults``
-and the tunings (``tune-hybrid``, ``tune-dfc``, ``tune-plus``, ``dfc-gain``)."""
+and the tunings (``tune-hybrid``, ``tune-dfc``, ``tune-adaptive``, ``tune-plus``, ``dfc-gain``)."""
 
 from __future__ import annotations
 
@@ -24,6 +24,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from vaicam.io import output_folder
 
     if args.which == "extensions":
+        if args.surfaces == "suite":
+            return cmd_suite(args)
         return cmd_extensions(args)
     if getattr(args, "force_freqs", None) and args.which != "control":
         raise ConfigError("--force-freqs is a variant of experiment control (Experiment II)")
@@ -152,6 +154,38 @@ def ext_sizes_of(args: argparse.Namespace):
     if per < 1 or not speeds:
         raise ConfigError("--per-speed must be >= 1 and --speeds not empty")
     return ExtSizes(speeds, per)
+
+
+def cmd_suite(args: argparse.Namespace) -> int:
+    """``vaicam experiment extensions --surfaces suite``: Experiment III on the surface suite."""
+    from vaicam.experiments.experiment_control import check_controllers
+    from vaicam.experiments.experiment_suite import (
+        SUITE_CONTROLLERS,
+        run_experiment_suite,
+        suite_table_markdown,
+    )
+    from vaicam.io import output_folder
+
+    if args.sma or args.dma or args.dma_m:
+        raise ConfigError("--surfaces suite trains its own models on the suite's data "
+                          "(OUT/models); --sma, --dma and --dma-m do not apply")
+    ctrls = (tuple(c.strip() for c in args.controllers.split(",") if c.strip())
+             if args.controllers else SUITE_CONTROLLERS)
+    ctrls = check_controllers(ctrls, SUITE_CONTROLLERS)
+    if args.model_seeds < 1:
+        raise ConfigError("--model-seeds must be >= 1")
+    cfg = resolve_config(args)
+    workers = positive_workers(args)
+    sizes = ext_sizes_of(args)
+    with output_folder(args.out):
+        suite = run_experiment_suite(args.profile, args.out, cfg=cfg,
+                                     model_seeds=tuple(range(args.model_seeds)),
+                                     controllers=ctrls, sizes=sizes, workers=workers,
+                                     progress=not args.no_progress,
+                                     executor=executor_of(args))
+    print(suite_table_markdown(suite))
+    print(f"-> {args.out} ({suite['wall_time_s']:.0f} s)")
+    return 0
 
 
 def cmd_extensions(args: argparse.Namespace) -> int:
@@ -392,7 +426,8 @@ def cmd_stability(args: argparse.Namespace) -> int:
 def register(sub) -> None:
     """Add the study commands to the ``vaicam`` subparsers."""
     for add in (_add_experiment, _add_reproduce, _add_headline, _add_bench, _add_faults, _add_tune_hybrid,
-                _add_tune_dfc, _add_tune_plus, _add_dfc_gain, _add_digests, _add_stability):
+                _add_tune_dfc, _add_tune_adaptive, _add_tune_plus, _add_dfc_gain, _add_digests,
+                _add_stability):
         add(sub)
 
 
@@ -426,7 +461,13 @@ def _add_experiment(sub) -> None:
     e.add_argument("--dma-m", type=Path, dest="dma_m",
                    help="extensions: the VAICAM-M model folder (layout dma_hist)")
     e.add_argument("--surfaces", default=None,
-                   help="extensions: comma-separated subset of default,soft,pad_mu")
+                   help="extensions: comma-separated subset of default,soft,pad_mu; or "
+                        "'suite': the surface suite (vaicam.surfaces.SUITE: training and "
+                        "unseen surfaces, the models trained on the suite's data, "
+                        "--model-seeds of them)")
+    e.add_argument("--model-seeds", type=int, default=3, dest="model_seeds",
+                   help="extensions --surfaces suite: training seeds per learned model "
+                        "(default 3)")
     e.add_argument("--speeds", default=None,
                    help="extensions: comma-separated subset of speeds [m/s] (reduced run)")
     e.add_argument("--per-speed", type=int, default=None, dest="per_speed",
@@ -602,6 +643,67 @@ def _add_tune_dfc(sub) -> None:
     d.add_argument("--workers", type=int, default=None, help="worker processes (default: all)")
     d.add_argument("--no-progress", action="store_true")
     d.set_defaults(func=cmd_tune_dfc)
+
+
+def _add_tune_adaptive(sub) -> None:
+    d = sub.add_parser("tune-adaptive", help="choose the dfc_adaptive settings on the suite's "
+                                             "training plans (docs/dfc_adaptive.md; never a "
+                                             "test line or an unseen surface)")
+    d.add_argument("--out", type=Path, required=True, help="JSON file for the results")
+    d.add_argument("--profile", choices=("quick", "paper"), default="paper")
+    d.add_argument("--seed", type=int, default=0, help="dma_suite protocol seed")
+    d.add_argument("--fractions", type=_floats, default=None, metavar="G1,G2,...",
+                   help="fractions of the identified stability limit (default "
+                        "0.125,0.25,0.5,1,2)")
+    d.add_argument("--variants", default=None, metavar="V1,V2,...",
+                   help="plain, feedforward, guard, feedforward+guard (default: all)")
+    d.add_argument("--surfaces", default=None, metavar="S1,S2,...",
+                   help="only the plans on these training surfaces (default: every one)")
+    d.add_argument("--max-duration", type=float, default=10.0,
+                   help="shorten each training plan to this many seconds (default 10)")
+    d.add_argument("--config", type=Path, help="JSON config (partial ok)")
+    d.add_argument("--workers", type=int, default=None, help="worker processes (default: all)")
+    d.add_argument("--no-progress", action="store_true")
+    d.set_defaults(func=cmd_tune_adaptive)
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") \
+            from None
+
+
+def cmd_tune_adaptive(args: argparse.Namespace) -> int:
+    from vaicam.config import default_config, load_config_file
+    from vaicam.experiments.tune_adaptive import (
+        FRACTIONS,
+        VARIANTS,
+        to_markdown,
+        tune_adaptive,
+    )
+    from vaicam.io import atomic_write_json
+
+    workers = positive_workers(args)
+    cfg = load_config_file(args.config) if args.config else default_config()
+    variants = (tuple(v.strip() for v in args.variants.split(",") if v.strip())
+                if args.variants else tuple(VARIANTS))
+    surfaces = (tuple(s.strip() for s in args.surfaces.split(",") if s.strip())
+                if args.surfaces else None)
+    rep = tune_adaptive(args.profile, args.seed, cfg, args.max_duration, workers,
+                        progress=not args.no_progress, fractions=args.fractions or FRACTIONS,
+                        variants=variants, surfaces=surfaces)
+    atomic_write_json(args.out, rep)
+    print(to_markdown(rep))
+    b, c = rep["best"], rep["chosen"]
+    print(f"tune-adaptive: {len(rep['results'])} grid points x {len(rep['plans'])} training "
+          f"plans on {', '.join(rep['surfaces'])} in {rep['wall_time_s']:.0f} s; best "
+          f"{b['variant']} at {b['settings']['stability_fraction']:g} "
+          f"({b['rmse_mean_n']:.4f} N); chosen (gain margin {rep['margin']:g}) "
+          f"{c['variant']} at {c['settings']['stability_fraction']:g}: mean RMSE "
+          f"{c['rmse_mean_n']:.4f} N -> {args.out}")
+    return 0
 
 
 def _add_tune_plus(sub) -> None:

@@ -64,6 +64,14 @@ FEATURES = {
                                                      "spread_weight": 0.5}}),
     "exploration": ("dfc", {"episode": {"exploration_m": 0.002}}),
     "static": ("vaicam", {"episode": {"speed_mps": 0.0, "static_duration_s": 0.2}}),
+    # issue 23: the suite's families, the adaptive DFC's optional parts
+    "ramp": ("dfc_adaptive", {"plant": {"surface": "ramp_1"}}),
+    "patch": ("vaicam_m_adaptive", {"plant": {"surface": "patch_0"}}),
+    "wavy_surface": ("dfc_adaptive", {"plant": {"surface": "wavy_0"}}),
+    "markov_lookahead": ("vaicam_m_plus", {"optimizer_plus": {"lookahead_steps": 3}}),
+    "adaptive_guard": ("dfc_adaptive", {"plant": {"surface": "soft"},
+                                        "dfc_adaptive": {"guard_n": 0.5, "rate_limit_mps": 0.02,
+                                                         "feedforward": False}}),
     # the fci plant (issue 21): the command path, lost cycles, the F/T sensor's latency
     # and filter; its abort after too many lost cycles in a row; the wavy table
     "fci": ("vaicam", {"plant": {"hardware": "fci"}}),
