@@ -45,8 +45,9 @@ def training_plans(profile: str, seed: int, max_duration_s: float | None,
                    surfaces: tuple[str, ...] | None = None):
     """The ``dma_suite`` training plans (paper variant), each motion shortened to at most
     ``max_duration_s``; ``surfaces``: only the plans on these training surfaces."""
-    from vaicam.data.protocols import EpisodePlan, plan_protocol
+    from vaicam.data.protocols import plan_protocol
     from vaicam.errors import ConfigError
+    from vaicam.experiments.tune_dfc import capped
     from vaicam.surfaces import SUITE_TRAINING
 
     if surfaces is not None:
@@ -58,11 +59,7 @@ def training_plans(profile: str, seed: int, max_duration_s: float | None,
         raise ConfigError(f"max_duration_s must be > 0, got {max_duration_s!r}")
     plans = [p for p in plan_protocol("dma_suite", profile, seed, "paper")
              if p.split == "train" and (surfaces is None or p.params["surface"] in surfaces)]
-    if max_duration_s is None:
-        return plans
-    return [EpisodePlan(p.name, p.split, p.motion, p.seed,
-                        {**p.params, "duration_s": min(p.params["duration_s"], max_duration_s)})
-            for p in plans]
+    return capped(plans, max_duration_s)
 
 
 def _episode(task: tuple[dict, dict, dict]) -> dict[str, Any]:

@@ -59,7 +59,7 @@ def training_plans(profile: str, seed: int, max_duration_s: float | None,
     """The DMA protocol's training plans (paper data variant), each motion shortened
     to at most ``max_duration_s`` (None: as planned); the first ``max_plans`` of them
     (None: all; a reduced check of the rule)."""
-    from vaicam.data.protocols import EpisodePlan, plan_protocol
+    from vaicam.data.protocols import plan_protocol
     from vaicam.errors import ConfigError
 
     if max_duration_s is not None and not (math.isfinite(max_duration_s) and max_duration_s > 0):
@@ -67,6 +67,14 @@ def training_plans(profile: str, seed: int, max_duration_s: float | None,
     plans = [p for p in plan_protocol("dma", profile, seed, "paper") if p.split == "train"]
     if max_plans is not None:
         plans = plans[:max_plans]
+    return capped(plans, max_duration_s)
+
+
+def capped(plans: list, max_duration_s: float | None) -> list:
+    """``plans`` (:class:`~vaicam.data.protocols.EpisodePlan`) with their episodes cut to
+    ``max_duration_s`` (None: as they are)."""
+    from vaicam.data.protocols import EpisodePlan
+
     if max_duration_s is None:
         return plans
     return [EpisodePlan(p.name, p.split, p.motion, p.seed,
