@@ -12,8 +12,9 @@ prints the command step ``|dz_cmd|`` in that period, the largest command step of
 
     PYTHONPATH=src python scripts/handover_pairs.py [--json FILE]
 
-It runs on older vaicam versions too (the same episode, the same windows), so that two
-versions can be compared.
+It runs on the versions since the laws were written once (issue 20: ``OPT_O``), so that
+the hand-over before issue 22 (e.g. ``git worktree add /tmp/t 4c9e916`` and
+``PYTHONPATH=/tmp/t/src``) and after can be compared on the same episode and windows.
 """
 
 from __future__ import annotations
