@@ -513,8 +513,11 @@ def run_force_freqs(sma_dir, dma_dir, test_dir, out_dir, freqs=FORCE_FREQS_HZ, c
                                              per[f]["rmse_true_n"]["vaicam"]) for f in freqs]
                                     for c in ctrls if c != "vaicam" and "vaicam" in ctrls}}
     atomic_write_json(out / "force_freqs.json", summary)
-    head = ["force sine [Hz]", *(f"{c} true / measured [N]" for c in ctrls),
-            *(f"VAICAM < {c} (true), speeds" for c in summary["vaicam_wins_true"])]
+    from vaicam.experiments.palette import labels_of
+
+    lab = labels_of(ctrls, first.get("labels"))
+    head = ["force sine [Hz]", *(f"{lab[c]} true / measured [N]" for c in ctrls),
+            *(f"VAICAM < {lab[c]} (true), speeds" for c in summary["vaicam_wins_true"])]
     rows = []
     for i, f in enumerate(freqs):
         cells = [f"{f:g}"] + [f"{_f3(summary['rmse_true_mean_n'][c][i])} / "
