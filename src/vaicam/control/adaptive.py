@@ -66,7 +66,7 @@ import math
 
 import numpy as np
 
-from vaicam.control.dfc import DFC_P, DFC_S
+from vaicam.control.dfc import DFC_P, DFC_S, dfc_pi
 from vaicam.jit import law, slots
 
 #: Longest estimation window [periods] (the ring of past heights, velocities and forces).
@@ -349,19 +349,7 @@ def adaptive_step(p, s, dp, ds, z, zd, f_ref, f):
         u += s[ADA_S.ze] - s[ADA_S.ze0]
     s[ADA_S.u] = u
     # the DFC with the scheduled gains (its anti-windup), plus the feedforward
-    dh = f_ref - f
-    nxt = ds[DFC_S.integral_m] + s[ADA_S.ki] * dh * p[ADA_P.dt]
-    lim = dp[DFC_P.limit]
-    if nxt > lim:
-        nxt = lim
-        ds[DFC_S.saturated] = 1.0
-    elif nxt < -lim:
-        nxt = -lim
-        ds[DFC_S.saturated] = 1.0
-    else:
-        ds[DFC_S.saturated] = 0.0
-    ds[DFC_S.integral_m] = nxt
-    x_f = ds[DFC_S.z_ref_m] - (s[ADA_S.kp] * dh + nxt) + u
+    x_f = dfc_pi(ds, s[ADA_S.kp], s[ADA_S.ki], p[ADA_P.dt], dp[DFC_P.limit], f_ref - f) + u
     rate = p[ADA_P.rate]
     if rate > 0.0:
         floor = s[ADA_S.x_prev] - rate * p[ADA_P.dt]

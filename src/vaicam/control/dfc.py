@@ -31,11 +31,11 @@ DFC_S = slots("DFC_S", "integral_m z_ref_m saturated")
 
 
 @law(inline=True)
-def dfc_step(p, s, f_ref, f_meas):
-    """One control period: the z setpoint ``x_f`` [m] (``s``: :data:`DFC_S`)."""
-    dh = f_ref - f_meas
-    nxt = s[DFC_S.integral_m] + p[DFC_P.ki] * dh * p[DFC_P.dt]
-    lim = p[DFC_P.limit]
+def dfc_pi(s, kp, ki, dt, lim, dh):
+    """The PI law with its anti-windup clamp for the force error ``dh = f_ref - f``, with
+    the gains given (the DFC's own, or ``dfc_adaptive``'s scheduled ones): the z
+    setpoint ``x_f`` [m] (``s``: :data:`DFC_S`)."""
+    nxt = s[DFC_S.integral_m] + ki * dh * dt
     if nxt > lim:
         nxt = lim
         s[DFC_S.saturated] = 1.0
@@ -45,7 +45,13 @@ def dfc_step(p, s, f_ref, f_meas):
     else:
         s[DFC_S.saturated] = 0.0
     s[DFC_S.integral_m] = nxt
-    return s[DFC_S.z_ref_m] - (p[DFC_P.kp] * dh + nxt)
+    return s[DFC_S.z_ref_m] - (kp * dh + nxt)
+
+
+@law(inline=True)
+def dfc_step(p, s, f_ref, f_meas):
+    """One control period: the z setpoint ``x_f`` [m] (``s``: :data:`DFC_S`)."""
+    return dfc_pi(s, p[DFC_P.kp], p[DFC_P.ki], p[DFC_P.dt], p[DFC_P.limit], f_ref - f_meas)
 
 
 @law(inline=True)
